@@ -1,0 +1,120 @@
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from vat.geometry import (FisheyeCamera, T_from_quat_t, cam_from_world, invert_T, is_rotation, make_T,
+                          project_points, pycolmap_camera, quat_t_from_T, quat_to_rotmat, rigid3d_from_T,
+                          rotmat_to_quat, so3_exp, transform_points, heading_error_deg, box_corners)
+from vat.simulate.route import spot_cam_rig
+
+SPOT_C2 = FisheyeCamera(1920, 1080, 729.390015, 733.512451, 985.229675, 543.890869,
+                        -0.0470598862, -0.0034390844, 0.0035446882, -0.0004189369)
+
+
+def random_points(n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    P = rng.uniform([-4, -3, 0.5], [4, 3, 12], (n, 3))
+    return P
+
+
+def test_quaternion_round_trip():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        R = so3_exp(rng.normal(size=3) * 2)
+        assert is_rotation(R)
+        q = rotmat_to_quat(R)
+        assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1)
+        assert np.allclose(quat_to_rotmat(q), R, atol=1e-12)
+
+
+def test_quaternion_matches_pycolmap():
+    rng = np.random.default_rng(2)
+    R = so3_exp(rng.normal(size=3))
+    q_wxyz = rotmat_to_quat(R)
+    xyzw = pycolmap.Rotation3d(R).quat
+    assert np.allclose(np.abs(np.r_[xyzw[3], xyzw[:3]]), np.abs(q_wxyz), atol=1e-12)
+
+
+def test_invert_and_compose():
+    rng = np.random.default_rng(3)
+    T = make_T(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    assert np.allclose(invert_T(T) @ T, np.eye(4), atol=1e-12)
+    q, t = quat_t_from_T(T)
+    assert np.allclose(T_from_quat_t(q, t), T, atol=1e-12)
+    P = random_points(10)
+    assert np.allclose(transform_points(invert_T(T), transform_points(T, P)), P)
+
+
+def test_fisheye_projection_matches_opencv():
+    P = random_points()
+    uv, valid = SPOT_C2.project(P)
+    assert valid.all()
+    cv_uv, _ = cv2.fisheye.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), SPOT_C2.K, SPOT_C2.D)
+    assert np.abs(uv - cv_uv.reshape(-1, 2)).max() < 1e-6
+
+
+def test_fisheye_projection_matches_pycolmap():
+    P = random_points()
+    uv, _ = SPOT_C2.project(P)
+    cam = pycolmap_camera(SPOT_C2)
+    assert np.abs(uv - cam.img_from_cam(P)).max() < 1e-6
+    # and unprojection: pycolmap returns normalized image coordinates
+    rays = SPOT_C2.unproject(uv)
+    xy = cam.cam_from_img(uv)
+    assert np.abs(rays[:, :2] / rays[:, 2:] - xy).max() < 1e-6
+
+
+def test_unproject_inverts_project_and_opencv_undistort():
+    P = random_points()
+    uv, _ = SPOT_C2.project(P)
+    rays = SPOT_C2.unproject(uv)
+    assert np.allclose(rays, P / np.linalg.norm(P, axis=1, keepdims=True), atol=1e-9)
+    und = cv2.fisheye.undistortPoints(uv.reshape(-1, 1, 2), SPOT_C2.K, SPOT_C2.D).reshape(-1, 2)
+    assert np.abs(und - rays[:, :2] / rays[:, 2:]).max() < 1e-5
+
+
+def test_project_beyond_90_degrees():
+    # The ring cameras' corners reach about 86 degrees; the model stays exact past 90.
+    cam = SPOT_C2
+    P = np.array([[1.0, 0.0, -0.2], [0.0, 1.0, -0.5]])
+    uv, valid = cam.project(P)
+    assert valid.all()
+    rays = cam.unproject(uv)
+    assert np.allclose(rays, P / np.linalg.norm(P, axis=1, keepdims=True), atol=1e-8)
+
+
+def test_cam_from_world_matches_pycolmap_rig_composition():
+    """COLMAP: cam_from_world = cam_from_rig * rig_from_world, with rig = body."""
+    rig = spot_cam_rig()
+    rng = np.random.default_rng(4)
+    T_vision_body = make_T(so3_exp([0, 0, 0.7]), [3.0, -1.0, 0.52])
+    for name, rc in rig.items():
+        ours = cam_from_world(T_vision_body, rc.T_body_camera)
+        rig_from_world = rigid3d_from_T(invert_T(T_vision_body))
+        cam_from_rig = rigid3d_from_T(invert_T(rc.T_body_camera))
+        theirs = (cam_from_rig * rig_from_world).matrix()
+        assert np.allclose(ours[:3], theirs, atol=1e-12)
+        # a point straight ahead of each camera projects near its principal point
+        ahead = transform_points(invert_T(ours), np.array([[0, 0, 5.0]]))
+        uv, valid = project_points(rc.camera, ours, ahead)
+        assert valid.all() and np.allclose(uv[0], [rc.camera.cx, rc.camera.cy], atol=1e-6)
+
+
+def test_ring_rig_layout():
+    rig = spot_cam_rig()
+    fwd = {n: rc.T_body_camera[:3, 2] for n, rc in rig.items()}  # optical axes in the body frame
+    assert np.allclose(fwd["c2"], [1, 0, 0], atol=1e-12)
+    yaws = [np.degrees(np.arctan2(fwd[n][1], fwd[n][0])) for n in ("c0", "c1", "c2", "c3", "c4")]
+    assert np.allclose(np.diff(yaws), -72.0)
+
+
+def test_heading_error_symmetry():
+    assert heading_error_deg(np.radians(10), np.radians(190)) == pytest.approx(0.0)
+    assert heading_error_deg(np.radians(-5), np.radians(5)) == pytest.approx(10.0)
+    assert heading_error_deg(np.radians(91), np.radians(0)) == pytest.approx(89.0)
+
+
+def test_box_corners():
+    C = box_corners([1, 2, 0], (6.0, 2.0, 3.0), np.radians(90))
+    assert np.allclose(C.min(axis=0), [0, -1, 0]) and np.allclose(C.max(axis=0), [2, 5, 3])

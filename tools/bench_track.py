@@ -1,0 +1,68 @@
+"""Times the SORT tracker on a MOTChallenge detection file (default: TUD-Campus det.txt).
+
+    .venv/bin/python tools/bench_track.py [--det PATH] [--reps 7] [--preset sort]
+
+Prints, per repetition and as the median over repetitions, the time per frame and per
+detection of the tracking loop alone (detections already in memory, no file I/O), and
+the time of ``track_mot_file`` end to end (read, track, write).  A benchmark, not a test.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from vat.mot import read_mot  # noqa: E402
+from vat.track import track_mot, track_mot_file  # noqa: E402
+
+DEFAULT_DET = ROOT.parent / "shared" / "data" / "mot" / "TUD-Campus" / "det.txt"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--det", type=Path, default=DEFAULT_DET, help="MOTChallenge det.txt")
+    ap.add_argument("--reps", type=int, default=7, help="repetitions (median is reported)")
+    ap.add_argument("--preset", default="sort", help="tracking preset (default: sort)")
+    args = ap.parse_args(argv)
+    if not args.det.is_file():
+        print(f"bench_track: {args.det}: detection file not found", file=sys.stderr)
+        return 1
+
+    dets = read_mot(args.det)
+    n_frames = int(dets[:, 0].max()) if len(dets) else 0
+    n_dets = len(dets)
+    print(f"{args.det}: {n_frames} frames, {n_dets} detections, preset {args.preset}, "
+          f"{args.reps} repetitions")
+
+    track_mot(dets, args.preset)  # warm-up: imports, first allocations
+    loop, whole = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "tracks.txt"
+        for rep in range(args.reps):
+            t0 = time.perf_counter()
+            rows = track_mot(dets, args.preset)
+            t1 = time.perf_counter()
+            track_mot_file(args.det, out, preset=args.preset)
+            t2 = time.perf_counter()
+            loop.append(t1 - t0)
+            whole.append(t2 - t1)
+            print(f"  rep {rep + 1}: tracking {1e3 * (t1 - t0) / n_frames:.3f} ms/frame, "
+                  f"{1e6 * (t1 - t0) / n_dets:.1f} us/detection; "
+                  f"with file I/O {1e3 * (t2 - t1) / n_frames:.3f} ms/frame")
+    med, med_whole = statistics.median(loop), statistics.median(whole)
+    print(f"median tracking: {1e3 * med / n_frames:.3f} ms/frame, "
+          f"{1e6 * med / n_dets:.1f} us/detection, {n_frames / med:.0f} frames/s "
+          f"({1e3 * med:.1f} ms for the sequence, {len(rows)} track boxes out)")
+    print(f"median track_mot_file (read + track + write): {1e3 * med_whole / n_frames:.3f} ms/frame, "
+          f"{1e3 * med_whole:.1f} ms for the sequence")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""The ``vat`` command line: one sub-command per pipeline stage, plus simulate, run,
+evaluate and demo.  User mistakes print one line (``vat: error: ...``) and exit 2."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import VatError
+
+REPO = Path(__file__).resolve().parent.parent
+
+DESCRIPTION = """\
+vat: shipping containers found, identified, counted and placed in 3D from a Spot CAM+
+ring-camera survey.
+
+Pipeline stages, in order (each reads the previous stage's files in the workspace):
+  undistort -> detect -> track -> identify -> reconstruct -> model -> inventory
+`vat run WORKSPACE` runs the stages this version has, skipping finished ones.
+"""
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _cfg(args):
+    from .config import load_config
+    return load_config(getattr(args, "config", None), getattr(args, "set", None))
+
+
+def cmd_simulate(args):
+    from .simulate import simulate
+    simulate(args.scene, args.workspace, overwrite=args.overwrite, workers=args.workers, log=_log)
+
+
+def cmd_check(args):
+    from .survey import load_survey
+    s = load_survey(args.workspace)
+    _log(f"check: {s.root}: OK, {len(s.frames)} frames, {s.n_images} images, cameras {', '.join(s.cameras)}; "
+         f"{s.frames[-1].timestamp - s.frames[0].timestamp:.1f} s of survey")
+
+
+def cmd_run(args):
+    from .pipeline import run
+    run(args.workspace, _cfg(args), log=_log)
+
+
+def cmd_track(args):
+    from .track import track_mot_file
+    if args.mot_det:
+        if not args.out:
+            raise VatError("--out", "required with --mot-det (where to write the MOTChallenge tracks)")
+        cfg = _cfg(args).track
+        rows = track_mot_file(args.mot_det, args.out, preset=args.preset or cfg)
+        _log(f"track: wrote {len(rows)} track rows to {args.out}")
+        return
+    if not args.workspace:
+        raise VatError("track", "give a WORKSPACE, or --mot-det DET.txt --out TRACKS.txt")
+    from .pipeline import STAGES, stage_function
+    fn = stage_function(next(s for s in STAGES if s.name == "track"))
+    if fn is None:
+        raise VatError(args.workspace, "tracking a workspace needs its detections, and this version has no "
+                                       "detection stage yet; use --mot-det for a MOTChallenge detection file")
+    fn(args.workspace, _cfg(args).track, log=_log)
+
+
+def cmd_evaluate(args):
+    if args.mot_gt or args.mot_res:
+        if not (args.mot_gt and args.mot_res):
+            raise VatError("--mot-gt/--mot-res", "give both the ground truth and the results file")
+        from .mot_metrics import format_mot_table, score_mot
+        _log(format_mot_table({Path(args.mot_res).stem: score_mot(args.mot_gt, args.mot_res)}))
+        return
+    if not args.workspace:
+        raise VatError("evaluate", "give a WORKSPACE (or --mot-gt GT.txt --mot-res RES.txt)")
+    from .evaluate import evaluate_tracks, evaluate_workspace
+    if args.tracks:
+        evaluate_tracks(args.workspace, log=_log)
+    else:
+        evaluate_workspace(args.workspace, _cfg(args).evaluate, log=_log)
+
+
+def cmd_demo(args):
+    from .pipeline import run
+    from .simulate import simulate
+    ws = Path(args.workspace)
+    if (ws / "survey" / "frames.csv").is_file():
+        _log(f"demo: reusing the simulated survey in {ws}")
+    else:
+        simulate(REPO / "configs" / "scenes" / f"{args.scene}.yaml", ws, overwrite=True, log=_log)
+    run(ws, _cfg(args), log=_log)
+    if (ws / "inventory.json").is_file():
+        from .evaluate import evaluate_workspace
+        evaluate_workspace(ws, _cfg(args).evaluate, log=_log)
+    else:
+        _log("demo: no inventory yet (the stages that make it are not in this version), so nothing to evaluate; "
+             f"the survey and its ground truth are in {ws}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="vat", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"vat {__version__}")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="PRESET", help="a YAML preset (path or name in configs/); thesis values by default")
+    common.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting, e.g. track.tracker=sort")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("simulate", parents=[common], help="render a simulated survey with exact ground truth",
+                       description="Render SCENE.yaml into WORKSPACE/survey (the survey format) and WORKSPACE/truth.")
+    s.add_argument("scene", help="scene YAML, e.g. configs/scenes/thesis_sunny.yaml")
+    s.add_argument("workspace")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing survey")
+    s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("check", parents=[common], help="validate a workspace's survey (rig, frames, images)")
+    s.add_argument("workspace")
+    s.set_defaults(func=cmd_check)
+
+    s = sub.add_parser("run", parents=[common], help="run all available stages in order, resuming finished work")
+    s.add_argument("workspace")
+    s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("track", parents=[common], help="stage 3: per-camera SORT / ego-motion tracking",
+                       description="Track a workspace's detections, or a MOTChallenge detection file (--mot-det).")
+    s.add_argument("workspace", nargs="?")
+    s.add_argument("--mot-det", metavar="DET.txt", help="MOTChallenge detections to track instead of a workspace")
+    s.add_argument("--out", metavar="TRACKS.txt", help="output MOTChallenge tracks (with --mot-det)")
+    s.add_argument("--preset", choices=["sort"], help="sort: the paper's max_age 1, min_hits 3, IoU 0.3")
+    s.set_defaults(func=cmd_track)
+
+    s = sub.add_parser("evaluate", parents=[common], help="score a workspace against its truth/ (thesis metrics)",
+                       description="Inventory metrics (LA, LAGT, IDA, DM, errors) beside the thesis' table 4.3; "
+                                   "--tracks for MOT metrics per camera; --mot-gt/--mot-res for two MOT files.")
+    s.add_argument("workspace", nargs="?")
+    s.add_argument("--tracks", action="store_true", help="score WORKSPACE/tracks against truth/mot")
+    s.add_argument("--mot-gt", metavar="GT.txt")
+    s.add_argument("--mot-res", metavar="RES.txt")
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("demo", parents=[common], help="simulate the thesis' sunny survey once, then run and evaluate it")
+    s.add_argument("--workspace", default=str(REPO / "workspaces" / "demo"))
+    s.add_argument("--scene", default="thesis_sunny", help="a scene name in configs/scenes/")
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        args.func(args)
+    except VatError as e:
+        print(f"vat: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vat: interrupted; finished stages are kept and a re-run resumes after them", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

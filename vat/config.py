@@ -1,0 +1,143 @@
+"""vat's configuration, in one typed place.  The defaults are the thesis' values
+(``configs/default.yaml`` writes them out); a preset YAML overrides any subset, and the
+command line's ``--set section.key=value`` overrides that."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .errors import VatError
+
+
+@dataclass
+class UndistortConfig:
+    balance: float = 0.0
+    """cv2.fisheye balance: 0 keeps only valid pixels (narrower view), 1 keeps the whole fisheye view."""
+    fov_scale: float = 1.0
+    """Divisor of the new focal length (>1 widens the pinhole view)."""
+
+
+@dataclass
+class DetectConfig:
+    model: str = ""
+    """ONNX detector; empty means the model shipped with vat."""
+    input_size: int = 640
+    """Detector input (letterboxed square), thesis: EfficientDet-D1 at 640x640."""
+    score_threshold: float = 0.30
+    """Thesis: detections with score >= 0.30 are kept."""
+    nms_iou: float = 0.5
+
+
+@dataclass
+class TrackConfig:
+    tracker: str = "ego"
+    """``sort`` (the paper's constant-velocity SORT) or ``ego`` (uses the known robot motion)."""
+    iou_min: float = 0.30
+    """Thesis IoU_min: a detection matches a track only above this IoU."""
+    min_hits: int = 3
+    """Thesis T_min: hits before a track is reported."""
+    max_age: int = 3
+    """Thesis T_lost: frames without a match before a track is deleted (SORT's paper: 1)."""
+
+
+@dataclass
+class IdentifyConfig:
+    family: str = "tag36h11"
+    tag_size: float = 0.167
+    """Tag edge length in metres (the black square), thesis: 0.167 m."""
+    box_margin: float = 0.10
+    """Track boxes are enlarged by this fraction before searching them for tags."""
+
+
+@dataclass
+class ReconstructConfig:
+    ratio: float = 0.80
+    """Lowe's ratio test (thesis NNDR 0.80)."""
+    frame_window: int = 3
+    """Thesis: match across every three consecutive frames of a track."""
+    epipolar_px: float = 5.0
+    """Thesis: keep matches within 5 px of the epipolar line from the known poses."""
+    min_tri_angle_deg: float = 5.0
+    """Thesis minimum parallax 5 degrees (COLMAP's default is 1.5)."""
+
+
+@dataclass
+class ModelConfig:
+    kind: str = "cuboid"
+    """``cuboid`` (yaw-oriented, ISO size priors) or ``sphere`` (the thesis' RANSAC sphere)."""
+    sphere_r_min: float = 1.0
+    sphere_r_max: float = 1.8
+    sphere_min_inliers: int = 20
+    merge_overlap: float = 0.20
+    """Thesis: merge spheres while P = V_intersection / min(V1, V2) > 0.20."""
+
+
+@dataclass
+class EvaluateConfig:
+    match_gate_m: float = 1.5
+    """A model belongs to a true container when its centre lies within this distance of the
+    container's footprint."""
+    tag_tolerance_m: float = 0.5
+    """LAGT: the true tag must lie inside the model, grown by this much."""
+
+
+@dataclass
+class Config:
+    undistort: UndistortConfig = field(default_factory=UndistortConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    track: TrackConfig = field(default_factory=TrackConfig)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _apply(section_obj, section_name: str, values: dict, where: str):
+    if not isinstance(values, dict):
+        raise VatError(where, f"section '{section_name}' must be a mapping")
+    fields = {f.name: f for f in dataclasses.fields(section_obj)}
+    for key, val in values.items():
+        if key not in fields:
+            raise VatError(where, f"unknown setting '{section_name}.{key}' (known: {', '.join(fields)})")
+        typ = type(getattr(section_obj, key))
+        try:
+            if typ is bool and isinstance(val, str):
+                val = val.lower() in ("1", "true", "yes", "on")
+            setattr(section_obj, key, typ(val))
+        except (TypeError, ValueError):
+            raise VatError(where, f"setting '{section_name}.{key}' must be {typ.__name__}, got {val!r}") from None
+
+
+def load_config(preset: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Defaults, then a preset (a name in ``configs/`` or a YAML path), then ``key=value``
+    overrides such as ``track.tracker=sort``."""
+    cfg = Config()
+    if preset:
+        p = Path(preset)
+        if not p.is_file():
+            p = Path(__file__).resolve().parent.parent / "configs" / f"{preset}.yaml"
+        if not p.is_file():
+            raise VatError(preset, "config preset not found (give a YAML path or a name in configs/)")
+        try:
+            doc = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise VatError(p, f"not valid YAML ({str(e).splitlines()[0]})") from None
+        for sec, vals in doc.items():
+            if not hasattr(cfg, sec):
+                raise VatError(p, f"unknown config section '{sec}'")
+            _apply(getattr(cfg, sec), sec, vals, str(p))
+    for item in overrides or []:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise VatError("--set", f"expected section.key=value, got {item!r}")
+        key, val = item.split("=", 1)
+        sec, name = key.split(".", 1)
+        if not hasattr(cfg, sec):
+            raise VatError("--set", f"unknown config section '{sec}'")
+        _apply(getattr(cfg, sec), sec, {name: yaml.safe_load(val)}, "--set")
+    return cfg

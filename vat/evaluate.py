@@ -1,0 +1,234 @@
+"""``vat evaluate``: scores against ``truth/``.
+
+Inventory metrics (thesis section 3.4.7, table 4.3), computed from ``inventory.json``:
+
+* **LA**   localized assets / all assets (duplicates not counted)
+* **LAGT** tagged assets whose model contains the true tag position / tagged assets
+           (the thesis counted only tags it had detected; truth knows every tag)
+* **IDA**  tagged assets whose model carries the right tag ID / tagged assets
+* **DM**   duplicate models (a second or later model on an already localized asset)
+
+plus the count error (models - assets), false containers (models on no asset), the mean
+position error (m, footprint centres in the ground plane) and the mean heading error
+(degrees, modulo 180).
+
+A model belongs to the asset whose footprint lies nearest its centre, if that is within
+``EvaluateConfig.match_gate_m``; of several models on one asset, the nearest to its centre
+is the localization and the others are duplicates.
+
+``inventory.json`` schema (what the model stage writes; fields beyond these are kept)::
+
+    {"containers": [{"id": "V001", "center": [x, y, z], "tag_id": 1 | null,
+                     "iso_code": "MSKU9070323" | null, "size_class": "20ft" | ...,
+                     "heading_deg": 12.0 | null, "footprint": [[x, y] x 4] | null,
+                     "radius": 1.4 | null}]}          # radius: sphere models
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .config import EvaluateConfig
+from .errors import VatError
+from .geometry import heading_error_deg
+from .io import write_json
+
+THESIS_TABLE_4_3 = {
+    # weather: (LA, LAGT, IDA, DM) with generated SORT tracks (GTT = no)
+    "sunny": (4 / 5, 2 / 2, 2 / 4, 1),
+    "overcast": (4 / 5, 1 / 2, 2 / 4, 1),
+}
+
+
+def _load_json(path: Path, what: str):
+    if not path.is_file():
+        raise VatError(path, f"{what} not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise VatError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+
+
+def load_inventory(path) -> list[dict]:
+    doc = _load_json(Path(path), "inventory")
+    items = doc.get("containers") if isinstance(doc, dict) else None
+    if not isinstance(items, list):
+        raise VatError(path, "field 'containers' must be a list")
+    for i, c in enumerate(items):
+        ctr = c.get("center") if isinstance(c, dict) else None
+        if not isinstance(ctr, list) or len(ctr) < 2 or not all(isinstance(v, (int, float)) for v in ctr[:2]):
+            raise VatError(f"{path}: containers[{i}]", "field 'center' must be [x, y, z] in metres")
+    return items
+
+
+def _point_polygon_distance(p, poly) -> float:
+    """Distance (m) from a 2D point to a convex polygon (0 inside)."""
+    poly = np.asarray(poly, float)
+    inside = True
+    best = np.inf
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ab = b - a
+        cross = ab[0] * (p[1] - a[1]) - ab[1] * (p[0] - a[0])
+        if cross < 0:
+            inside = False
+        t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12), 0, 1)
+        best = min(best, float(np.linalg.norm(p - (a + t * ab))))
+    return 0.0 if inside else best
+
+
+def _model_contains(model: dict, point, tol: float) -> bool:
+    p = np.asarray(point, float)
+    if model.get("footprint"):
+        return _point_polygon_distance(p[:2], model["footprint"]) <= tol
+    if model.get("radius"):
+        return float(np.linalg.norm(p - np.asarray(model["center"], float)[:3])) <= model["radius"] + tol
+    return False
+
+
+def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags: list[dict],
+                    cfg: EvaluateConfig | None = None) -> dict:
+    cfg = cfg or EvaluateConfig()
+    n = len(truth_containers)
+    assign = []  # (model index, asset index or -1, distance to asset centre)
+    for mi, m in enumerate(models):
+        c = np.asarray(m["center"], float)[:2]
+        dists = [_point_polygon_distance(c, t["footprint"]) for t in truth_containers]
+        k = int(np.argmin(dists)) if dists else -1
+        if k >= 0 and dists[k] <= cfg.match_gate_m:
+            assign.append((mi, k, float(np.linalg.norm(c - np.asarray(truth_containers[k]["center"][:2])))))
+        else:
+            assign.append((mi, -1, np.inf))
+    primary: dict[int, int] = {}
+    duplicates = 0
+    for mi, k, d in sorted(assign, key=lambda a: a[2]):
+        if k < 0:
+            continue
+        if k in primary:
+            duplicates += 1
+        else:
+            primary[k] = mi
+    false_containers = sum(1 for _, k, _ in assign if k < 0)
+    tags_by_container = {t["container"]: t for t in truth_tags}
+    tagged = [k for k, t in enumerate(truth_containers) if t.get("tag_id") is not None]
+    lagt = ida = 0
+    per_asset = []
+    pos_err, head_err = [], []
+    for k, t in enumerate(truth_containers):
+        row = {"id": t["id"], "localized": k in primary, "model": None, "position_error_m": None,
+               "heading_error_deg": None, "tag_id": t.get("tag_id"), "tag_found": None, "code": t.get("code"),
+               "code_found": None}
+        if k in primary:
+            m = models[primary[k]]
+            row["model"] = m.get("id", primary[k])
+            e = float(np.linalg.norm(np.asarray(m["center"], float)[:2] - np.asarray(t["center"][:2])))
+            row["position_error_m"] = round(e, 4)
+            pos_err.append(e)
+            if m.get("heading_deg") is not None:
+                h = heading_error_deg(np.radians(m["heading_deg"]), np.radians(t["yaw_deg"]))
+                row["heading_error_deg"] = round(h, 3)
+                head_err.append(h)
+            row["tag_found"] = m.get("tag_id")
+            row["code_found"] = m.get("iso_code")
+            if t.get("tag_id") is not None:
+                tag = tags_by_container.get(t["id"])
+                if tag is not None and _model_contains(m, tag["center"], cfg.tag_tolerance_m):
+                    lagt += 1
+                if m.get("tag_id") == t["tag_id"]:
+                    ida += 1
+        per_asset.append(row)
+    coded = [t for t in truth_containers if t.get("code")]
+    codes_read = sum(1 for r in per_asset if r["code"] and r["code_found"] == r["code"])
+    return {
+        "assets": n, "models": len(models),
+        "LA": len(primary) / n if n else 0.0, "localized": len(primary),
+        "LAGT": lagt / len(tagged) if tagged else None, "localized_with_tag": lagt, "tagged": len(tagged),
+        "IDA": ida / len(tagged) if tagged else None, "identified": ida,
+        "DM": duplicates, "count_error": len(models) - n, "false_containers": false_containers,
+        "codes_read": codes_read, "coded": len(coded),
+        "mean_position_error_m": float(np.mean(pos_err)) if pos_err else None,
+        "mean_heading_error_deg": float(np.mean(head_err)) if head_err else None,
+        "per_asset": per_asset,
+    }
+
+
+def _fmt(v, frac_of=None):
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    return str(v)
+
+
+def format_inventory_table(m: dict, weather: str | None = None) -> str:
+    th = THESIS_TABLE_4_3.get(weather or "")
+    lines = [f"{'metric':<26}{'vat':>10}{'thesis (table 4.3)':>22}"]
+    rows = [("LA (localized / all)", f"{m['localized']}/{m['assets']}", th and f"{th[0]:.2f}"),
+            ("LAGT (model holds tag)", f"{m['localized_with_tag']}/{m['tagged']}", th and f"{th[1]:.2f}"),
+            ("IDA (identified / tagged)", f"{m['identified']}/{m['tagged']}", th and f"{th[2]:.2f}"),
+            ("DM (duplicate models)", str(m["DM"]), th and str(th[3])),
+            ("count error", str(m["count_error"]), None),
+            ("false containers", str(m["false_containers"]), None),
+            ("ISO codes read", f"{m['codes_read']}/{m['coded']}", None),
+            ("mean position error (m)", _fmt(m["mean_position_error_m"]), None),
+            ("mean heading error (deg)", _fmt(m["mean_heading_error_deg"]), None)]
+    for name, ours, theirs in rows:
+        lines.append(f"{name:<26}{ours:>10}{(theirs or '-'):>22}")
+    return "\n".join(lines)
+
+
+def load_truth(workspace) -> tuple[list[dict], list[dict], str | None]:
+    truth = Path(workspace) / "truth"
+    if not truth.is_dir():
+        raise VatError(truth, "no ground truth in this workspace (simulated surveys have one)")
+    containers = _load_json(truth / "containers.json", "truth containers")["containers"]
+    tags = _load_json(truth / "tags.json", "truth tags").get("tags", []) if (truth / "tags.json").is_file() else []
+    weather = None
+    scene = truth / "scene.yaml"
+    if scene.is_file():
+        import yaml
+        weather = (yaml.safe_load(scene.read_text()) or {}).get("weather")
+    return containers, tags, weather
+
+
+def evaluate_workspace(workspace, cfg: EvaluateConfig | None = None, log=print) -> dict:
+    """Score ``WORKSPACE/inventory.json`` against ``WORKSPACE/truth``; writes
+    ``report/metrics.json`` and prints the table beside the thesis' table 4.3."""
+    workspace = Path(workspace)
+    containers, tags, weather = load_truth(workspace)
+    inv = workspace / "inventory.json"
+    if not inv.is_file():
+        raise VatError(inv, "not found: the inventory stage has not run on this workspace yet")
+    metrics = score_inventory(load_inventory(inv), containers, tags, cfg)
+    metrics["weather"] = weather
+    write_json(workspace / "report" / "metrics.json", metrics)
+    log(format_inventory_table(metrics, weather))
+    log(f"evaluate: wrote {workspace / 'report' / 'metrics.json'}")
+    return metrics
+
+
+def evaluate_tracks(workspace, tracks_dir=None, log=print) -> dict:
+    """MOT metrics of ``WORKSPACE/tracks/cN.txt`` against ``truth/mot/cN.txt``, per camera
+    and overall (the thesis' table 4.2)."""
+    from .mot_metrics import format_mot_table, score_mot_many
+    workspace = Path(workspace)
+    gt_dir = workspace / "truth" / "mot"
+    res_dir = Path(tracks_dir) if tracks_dir else workspace / "tracks"
+    if not gt_dir.is_dir():
+        raise VatError(gt_dir, "no ground-truth tracks")
+    if not res_dir.is_dir():
+        raise VatError(res_dir, "no tracks to score (run `vat track` first)")
+    seqs = {}
+    for gt in sorted(gt_dir.glob("c*.txt")):
+        res = res_dir / gt.name
+        if res.is_file():
+            seqs[gt.stem] = (gt, res)
+    if not seqs:
+        raise VatError(res_dir, "holds no per-camera track files c0.txt .. c4.txt")
+    rows = score_mot_many(seqs)
+    write_json(workspace / "report" / "tracking.json", rows)
+    log(format_mot_table(rows))
+    return rows

@@ -1,0 +1,354 @@
+"""All of vat's geometry: rigid transforms, quaternions, the fisheye camera model.
+
+Conventions (the same as Spot's SDK and COLMAP):
+
+* A transform ``T_a_b`` is a 4x4 matrix that maps points from frame ``b`` into frame ``a``:
+  ``p_a = T_a_b @ p_b``.  Frames: ``vision`` (Spot's inertial frame, metres, z up),
+  ``body`` (the robot, x forward, y left, z up), and one frame per camera (OpenCV axes:
+  x right, y down, z forward).
+* COLMAP's ``cam_from_world`` is ``T_camera_vision`` = inverse of ``T_vision_camera``.
+* Quaternions are ``(w, x, y, z)``, unit norm, as in COLMAP's text format.
+* The camera model is ``OPENCV_FISHEYE`` (Kannala-Brandt with k1..k4), the model of
+  ``cv2.fisheye`` and of Spot CAM+'s published calibration.  Params ``fx fy cx cy k1 k2 k3 k4``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# ----------------------------------------------------------------------------- SE(3)
+
+
+def quat_to_rotmat(q_wxyz) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) to a 3x3 rotation matrix."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rotmat_to_quat(R) -> np.ndarray:
+    """3x3 rotation matrix to a unit quaternion (w, x, y, z) with w >= 0."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def make_T(R=None, t=None) -> np.ndarray:
+    """4x4 transform from a rotation matrix and a translation (metres)."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = np.asarray(t, dtype=float).reshape(3)
+    return T
+
+
+def T_from_quat_t(q_wxyz, t) -> np.ndarray:
+    return make_T(quat_to_rotmat(q_wxyz), t)
+
+
+def quat_t_from_T(T) -> tuple[np.ndarray, np.ndarray]:
+    T = np.asarray(T, dtype=float)
+    return rotmat_to_quat(T[:3, :3]), T[:3, 3].copy()
+
+
+def invert_T(T) -> np.ndarray:
+    """Inverse of a rigid transform, exactly (R^T, -R^T t)."""
+    T = np.asarray(T, dtype=float)
+    R, t = T[:3, :3], T[:3, 3]
+    return make_T(R.T, -R.T @ t)
+
+
+def transform_points(T_a_b, points_b) -> np.ndarray:
+    """Apply ``T_a_b`` to an (N, 3) array of points given in frame b."""
+    P = np.asarray(points_b, dtype=float)
+    return P @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
+
+
+def rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=float)
+
+
+def rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
+
+
+def yaw_of(R) -> float:
+    """Heading (radians) of the x axis of a rotation matrix, projected on the ground plane."""
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def is_rotation(R, tol=1e-6) -> bool:
+    R = np.asarray(R, dtype=float)
+    return R.shape == (3, 3) and np.allclose(R.T @ R, np.eye(3), atol=tol) and np.linalg.det(R) > 0
+
+
+def so3_exp(w) -> np.ndarray:
+    """Rotation matrix of a rotation vector (axis * angle, radians)."""
+    w = np.asarray(w, dtype=float)
+    th = np.linalg.norm(w)
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def rotation_angle_deg(R) -> float:
+    """The angle (degrees) of a rotation matrix."""
+    c = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+# Rotation from the body frame (x fwd, y left, z up) to a forward-looking OpenCV camera
+# (x right, y down, z fwd): columns are the camera axes expressed in the body frame.
+R_BODY_CVCAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def cam_from_world(T_vision_body, T_body_camera) -> np.ndarray:
+    """COLMAP's ``cam_from_world`` (4x4) for one camera of the rig at one robot pose."""
+    return invert_T(T_vision_body @ T_body_camera)
+
+
+# ---------------------------------------------------------------------- fisheye model
+
+
+@dataclass(frozen=True)
+class FisheyeCamera:
+    """An ``OPENCV_FISHEYE`` camera: equidistant projection with the polynomial
+    theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8), in pixels."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    k1: float = 0.0
+    k2: float = 0.0
+    k3: float = 0.0
+    k4: float = 0.0
+
+    @property
+    def params(self) -> list[float]:
+        """Parameters in COLMAP's order: fx, fy, cx, cy, k1, k2, k3, k4."""
+        return [self.fx, self.fy, self.cx, self.cy, self.k1, self.k2, self.k3, self.k4]
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    @property
+    def D(self) -> np.ndarray:
+        """Distortion vector in ``cv2.fisheye``'s layout (4, 1)."""
+        return np.array([self.k1, self.k2, self.k3, self.k4], dtype=float).reshape(4, 1)
+
+    def distort_theta(self, theta):
+        t2 = theta * theta
+        return theta * (1 + t2 * (self.k1 + t2 * (self.k2 + t2 * (self.k3 + t2 * self.k4))))
+
+    def max_theta(self) -> float:
+        """Largest incidence angle (radians) where theta_d(theta) is still increasing, capped
+        just below 180 degrees: beyond it the model is not invertible."""
+        th = np.linspace(0, np.pi * 0.999, 4000)
+        d = np.diff(self.distort_theta(th))
+        bad = np.nonzero(d <= 0)[0]
+        return float(th[bad[0]] if len(bad) else th[-1])
+
+    def project(self, points_cam) -> tuple[np.ndarray, np.ndarray]:
+        """Project (N, 3) points in the camera frame to (N, 2) pixels.
+
+        Returns ``(uv, valid)``; ``valid`` is False for points at the centre of projection
+        or beyond the model's invertible field of view.  Unlike ``cv2.fisheye.projectPoints``
+        this also handles points with z <= 0 (theta over 90 degrees) correctly."""
+        P = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+        rxy = np.hypot(P[:, 0], P[:, 1])
+        theta = np.arctan2(rxy, P[:, 2])
+        theta_d = self.distort_theta(theta)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(rxy > 1e-12, theta_d / rxy, 1.0 / np.maximum(P[:, 2], 1e-12))
+        uv = np.stack([self.fx * P[:, 0] * scale + self.cx, self.fy * P[:, 1] * scale + self.cy], axis=1)
+        valid = (np.linalg.norm(P, axis=1) > 1e-12) & (theta < self.max_theta())
+        return uv, valid
+
+    def unproject(self, uv) -> np.ndarray:
+        """Unit rays (N, 3) in the camera frame for (N, 2) pixels (inverse of ``project``).
+
+        theta_d -> theta by Newton's method; pixels beyond the invertible field of view get
+        NaN rays."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        mx = (uv[:, 0] - self.cx) / self.fx
+        my = (uv[:, 1] - self.cy) / self.fy
+        theta_d = np.hypot(mx, my)
+        theta = theta_d.copy()
+        for _ in range(12):
+            t2 = theta * theta
+            f = self.distort_theta(theta) - theta_d
+            df = 1 + t2 * (3 * self.k1 + t2 * (5 * self.k2 + t2 * (7 * self.k3 + t2 * 9 * self.k4)))
+            theta = theta - f / df
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(theta_d > 1e-12, np.sin(theta) / theta_d, 1.0)
+        rays = np.stack([mx * s, my * s, np.cos(theta)], axis=1)
+        bad = (theta < 0) | (theta > self.max_theta()) | (np.abs(self.distort_theta(theta) - theta_d) > 1e-6)
+        rays[bad] = np.nan
+        return rays
+
+    def pixel_rays(self, step: int = 1) -> np.ndarray:
+        """Unit rays (H/step, W/step, 3) through pixel centres, as float32."""
+        us = np.arange(0, self.width, step, dtype=float) + 0.5 * step - 0.5
+        vs = np.arange(0, self.height, step, dtype=float) + 0.5 * step - 0.5
+        U, V = np.meshgrid(us, vs)
+        rays = self.unproject(np.stack([U.ravel(), V.ravel()], axis=1))
+        return rays.reshape(len(vs), len(us), 3).astype(np.float32)
+
+    def scaled(self, factor: float) -> "FisheyeCamera":
+        """The same lens at another image resolution (pixel centres kept consistent)."""
+        return FisheyeCamera(
+            int(round(self.width * factor)), int(round(self.height * factor)),
+            self.fx * factor, self.fy * factor,
+            (self.cx + 0.5) * factor - 0.5, (self.cy + 0.5) * factor - 0.5,
+            self.k1, self.k2, self.k3, self.k4)
+
+
+def project_points(camera: FisheyeCamera, cam_from_world_T, points_world):
+    """Project world points through a camera pose; returns (uv, valid) where valid also
+    requires the point to be in front of the camera's principal plane (z > 0)."""
+    P = transform_points(cam_from_world_T, points_world)
+    uv, valid = camera.project(P)
+    return uv, valid & (P[:, 2] > 0)
+
+
+def box_corners(center, size_lwh, yaw) -> np.ndarray:
+    """The 8 corners (8, 3) of a yaw-oriented box: ``center`` is the centre of its base
+    footprint at ground height ``center[2]`` (the box spans z .. z + height)."""
+    L, W, H = size_lwh
+    cx, cy, cz = center
+    xs = np.array([-1, 1, 1, -1, -1, 1, 1, -1]) * L / 2
+    ys = np.array([-1, -1, 1, 1, -1, -1, 1, 1]) * W / 2
+    zs = np.array([0, 0, 0, 0, 1, 1, 1, 1]) * H
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([cx + c * xs - s * ys, cy + s * xs + c * ys, cz + zs], axis=1)
+
+
+def footprint(center_xy, length, width, yaw) -> np.ndarray:
+    """Ground footprint polygon (4, 2), counter-clockwise, of a yaw-oriented box."""
+    return box_corners([center_xy[0], center_xy[1], 0.0], (length, width, 0.0), yaw)[:4, :2]
+
+
+def heading_error_deg(yaw_a, yaw_b, symmetry_deg=180.0) -> float:
+    """Smallest angle between two headings, modulo the object's symmetry (a container
+    looks the same turned by 180 degrees)."""
+    d = (np.degrees(yaw_a - yaw_b)) % symmetry_deg
+    return float(min(d, symmetry_deg - d))
+
+
+# ---------------------------------------------------------------------- pinhole model
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A COLMAP ``PINHOLE`` camera (no distortion): params ``fx fy cx cy`` in pixels.  Used
+    for already undistorted photographs (e.g. the Strecha sets); same interface as
+    :class:`FisheyeCamera`."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @property
+    def params(self) -> list[float]:
+        """Parameters in COLMAP's order: fx, fy, cx, cy."""
+        return [self.fx, self.fy, self.cx, self.cy]
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    @property
+    def D(self) -> np.ndarray:
+        """No distortion: zeros (4, 1), so code written for ``cv2.fisheye`` still runs."""
+        return np.zeros((4, 1))
+
+    def max_theta(self) -> float:
+        """A pinhole sees strictly less than 90 degrees off its axis."""
+        return float(np.pi / 2)
+
+    def project(self, points_cam) -> tuple[np.ndarray, np.ndarray]:
+        """Project (N, 3) camera-frame points to (N, 2) pixels; ``valid`` is False for
+        points on or behind the principal plane (z <= 0), whose pixels are meaningless."""
+        P = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+        z = P[:, 2]
+        valid = z > 1e-12
+        zs = np.where(valid, z, 1.0)
+        uv = np.stack([self.fx * P[:, 0] / zs + self.cx, self.fy * P[:, 1] / zs + self.cy], axis=1)
+        return uv, valid
+
+    def unproject(self, uv) -> np.ndarray:
+        """Unit rays (N, 3) in the camera frame for (N, 2) pixels."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        rays = np.stack([(uv[:, 0] - self.cx) / self.fx, (uv[:, 1] - self.cy) / self.fy,
+                         np.ones(len(uv))], axis=1)
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def pixel_rays(self, step: int = 1) -> np.ndarray:
+        """Unit rays (H/step, W/step, 3) through pixel centres, as float32."""
+        us = np.arange(0, self.width, step, dtype=float) + 0.5 * step - 0.5
+        vs = np.arange(0, self.height, step, dtype=float) + 0.5 * step - 0.5
+        U, V = np.meshgrid(us, vs)
+        rays = self.unproject(np.stack([U.ravel(), V.ravel()], axis=1))
+        return rays.reshape(len(vs), len(us), 3).astype(np.float32)
+
+    def scaled(self, factor: float) -> "PinholeCamera":
+        """The same camera at another image resolution (pixel centres kept consistent)."""
+        return PinholeCamera(
+            int(round(self.width * factor)), int(round(self.height * factor)),
+            self.fx * factor, self.fy * factor,
+            (self.cx + 0.5) * factor - 0.5, (self.cy + 0.5) * factor - 0.5)
+
+
+def camera_model_name(camera) -> str:
+    """COLMAP's model name of a vat camera: ``OPENCV_FISHEYE`` or ``PINHOLE``."""
+    return "PINHOLE" if isinstance(camera, PinholeCamera) else "OPENCV_FISHEYE"
+
+
+def rigid3d_from_T(T):
+    """A 4x4 transform as a ``pycolmap.Rigid3d`` (pycolmap's quaternions are x, y, z, w)."""
+    import pycolmap
+    T = np.asarray(T, dtype=float)
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3].copy())
+
+
+def pycolmap_camera(camera: FisheyeCamera, camera_id: int = 1):
+    """The same camera as a ``pycolmap.Camera`` (model OPENCV_FISHEYE)."""
+    import pycolmap
+    cam = pycolmap.Camera(model="OPENCV_FISHEYE", width=camera.width, height=camera.height, params=camera.params)
+    cam.camera_id = camera_id
+    return cam

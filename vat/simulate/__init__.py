@@ -1,0 +1,302 @@
+"""``vat simulate SCENE.yaml WORKSPACE``: a survey of a simulated yard, with exact truth.
+
+Writes ``WORKSPACE/survey/`` (the same format a real Spot survey is written in, see
+:mod:`vat.survey`) and ``WORKSPACE/truth/``:
+
+* ``containers.json``  id, colour, code, tag, size class and size, centre, yaw, 3D corners, footprint
+* ``tags.json``        each tag's ID, container, face, centre and corners in ``vision``, T_vision_tag
+* ``boxes.json``       COCO: per image the visible box of each container shown at least 20 %
+                       (the thesis' VOC rule), with its visible fraction and track id
+* ``mot/cN.txt``       per-camera MOTChallenge ground-truth tracks, one identity per container
+* ``rig.yaml``, ``frames.csv``  the exact rig and poses (the survey's may carry noise)
+* ``scene.yaml``       the scene the survey was made from
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from ..errors import VatError
+from ..geometry import box_corners, footprint, invert_T, make_T, quat_t_from_T, rot_z
+from ..io import write_json
+from ..survey import CAMERA_NAMES, Frame, write_frames, write_rig
+from .render import Box, Tag, World, lighting_for, render
+from .route import capture_times, noisy_poses, noisy_rig, plan_trajectory, spot_cam_rig
+from .scene import Scene, load_scene
+from .textures import backdrop, container_textures, generic_texture, ground_textures, tag_bitmap
+
+MIN_VISIBLE_FRACTION = 0.20  # thesis / PASCAL VOC: label only if at least 20 % is visible
+FACE_OF = {"left": "+y", "right": "-y", "door": "-x", "front": "+x"}
+
+
+def _offset(center, yaw, dx, dy):
+    c, s = np.cos(yaw), np.sin(yaw)
+    return (center[0] + c * dx - s * dy, center[1] + s * dx + c * dy)
+
+
+def build_world(scene: Scene) -> World:
+    rng = np.random.default_rng(scene.seed + 101)
+    boxes = []
+    for k, c in enumerate(scene.containers):
+        L, W, H = c.size
+        tex = container_textures(c, rng)
+        tags = []
+        if c.tag:
+            face = FACE_OF[c.tag.face]
+            width = L if face in ("+y", "-y") else W
+            tags.append(Tag(face, width / 2 + c.tag.offset, H - c.tag.height, c.tag.size, tag_bitmap(c.tag.id)))
+        boxes.append(Box(c.center, 0.0, (L, W, H), c.yaw, tex, tex["+z"], owner=k, specular=0.6, tags=tags))
+    for o in scene.occluders:
+        if o.type == "car":
+            paint = generic_texture(o.color, rng, "paint")
+            glass = generic_texture((30, 34, 40), rng, "glass")
+            rubber = generic_texture((20, 20, 20), rng, "rubber")
+            boxes.append(Box(o.center, 0.30, (4.4, 1.8, 0.72), o.yaw, {}, paint, specular=0.9))
+            boxes.append(Box(_offset(o.center, o.yaw, -0.25, 0), 1.02, (2.3, 1.62, 0.46), o.yaw, {"+z": paint}, glass,
+                             specular=1.0))
+            for dx in (-1.35, 1.35):
+                for dy in (-0.78, 0.78):
+                    boxes.append(Box(_offset(o.center, o.yaw, dx, dy), 0.0, (0.66, 0.24, 0.62), o.yaw, {}, rubber))
+        elif o.type == "pallet":
+            wood = generic_texture(o.color, rng, "wood")
+            card = generic_texture((170, 140, 100), rng, "cardboard")
+            boxes.append(Box(o.center, 0.0, (1.2, 1.0, 0.14), o.yaw, {}, wood))
+            boxes.append(Box(o.center, 0.14, (1.1, 0.9, 1.0), o.yaw, {}, card))
+        elif o.type == "scaffolding":
+            steel = generic_texture(o.color, rng, "steel")
+            wood = generic_texture((150, 110, 70), rng, "wood")
+            t = 0.05
+            for dx in (-1.5, 0.0, 1.5):
+                for dy in (-0.6, 0.6):
+                    boxes.append(Box(_offset(o.center, o.yaw, dx, dy), 0.0, (t, t, 4.0), o.yaw, {}, steel, specular=0.5))
+            for z in (0.2, 2.0, 3.9):
+                for dy in (-0.6, 0.6):
+                    boxes.append(Box(_offset(o.center, o.yaw, 0, dy), z, (3.0 + t, t, t), o.yaw, {}, steel, specular=0.5))
+            for z in (2.0, 3.9):
+                for dx in (-1.5, 0.0, 1.5):
+                    boxes.append(Box(_offset(o.center, o.yaw, dx, 0), z, (t, 1.2, t), o.yaw, {}, steel, specular=0.5))
+            boxes.append(Box(o.center, 2.05, (3.0, 1.2, 0.04), o.yaw, {}, wood))
+        else:
+            boxes.append(Box(o.center, 0.0, o.size, o.yaw, {}, generic_texture(o.color, rng, "steel"), specular=0.3))
+    centre = scene.route.mean(axis=0)
+    return World(boxes, ground_textures(rng), backdrop(rng, centre), lighting_for(scene.weather, scene.sun_azimuth,
+                                                                                  scene.sun_elevation),
+                 len(scene.containers))
+
+
+# Worker state, inherited by forked workers (the world's textures are built once).
+_STATE: dict = {}
+
+
+def _render_task(task):
+    fi, cam = task
+    st = _STATE
+    rc = st["rig"][cam]
+    T_vision_camera = st["poses"][fi] @ rc.T_body_camera
+    rng = np.random.default_rng([st["seed"], fi, CAMERA_NAMES.index(cam)])
+    img, owner, stats = render(st["world"], rc.camera, st["rays"][cam], T_vision_camera, rng)
+    trunc = _truncation(st["world"], rc.camera, st["rays_ext"][cam], T_vision_camera)
+    out = st["tmp"] / "survey" / st["image_rel"][(fi, cam)]
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+    out.write_bytes(buf.tobytes())
+    return fi, cam, stats, trunc
+
+
+def _extended_rays(camera):
+    """Rays on a coarse grid reaching half an image beyond each border: they see the parts
+    of a container cut off by the image edge, for the visible fraction."""
+    step = max(4, int(camera.width / 240))
+    us = np.arange(-camera.width / 2, camera.width * 1.5, step)
+    vs = np.arange(-camera.height / 2, camera.height * 1.5, step)
+    U, V = np.meshgrid(us, vs)
+    rays = camera.unproject(np.stack([U.ravel(), V.ravel()], axis=1))
+    inside = (U >= 0) & (U < camera.width) & (V >= 0) & (V < camera.height)
+    ok = np.isfinite(rays[:, 0])
+    return rays[ok].astype(np.float32), inside.ravel()[ok]
+
+
+def _truncation(world: World, camera, rays_ext, T_vision_camera):
+    rays, inside = rays_ext
+    D = rays @ T_vision_camera[:3, :3].T.astype(np.float32)
+    o = T_vision_camera[:3, 3]
+    out = {}
+    for box in world.boxes:
+        if box.owner < 0:
+            continue
+        t = box.intersect(o, D)
+        hit = np.isfinite(t)
+        n = int(hit.sum())
+        if n:
+            out[box.owner] = float((hit & inside).sum()) / n
+    return out
+
+
+def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None = None, log=print) -> dict:
+    """Render the scene's survey into ``workspace``; returns a summary dict."""
+    scene = load_scene(scene_path)
+    workspace = Path(workspace)
+    if (workspace / "survey").exists() and not overwrite:
+        raise VatError(workspace / "survey", "already exists (use --overwrite to replace it)")
+    t0 = time.time()
+    rng = np.random.default_rng(scene.seed)
+    rig = spot_cam_rig(scene.image_scale)
+    traj = plan_trajectory(scene.route, scene.speed, scene.yaw_rate)
+    times = capture_times(traj.duration, scene.fps, scene.drop_prob, rng)
+    poses = [traj.pose(t) for t in times]
+    walked = np.array([traj.distance_walked(t) for t in times])
+    survey_poses = noisy_poses(poses, walked, scene.noise, rng)
+    survey_rig = noisy_rig(rig, scene.noise, rng)
+
+    tmp = workspace / ".simulate.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "survey" / "images").mkdir(parents=True)
+    (tmp / "truth" / "mot").mkdir(parents=True)
+    image_rel = {}
+    frames, frames_true = [], []
+    for fi, (t, Ts, Tt) in enumerate(zip(times, survey_poses, poses)):
+        imgs = {}
+        for cam in CAMERA_NAMES:
+            if scene.image_drop_prob and rng.random() < scene.image_drop_prob:
+                continue
+            imgs[cam] = f"images/{cam}/{fi:06d}.jpg"
+            image_rel[(fi, cam)] = imgs[cam]
+        frames.append(Frame(fi, float(t), Ts, imgs))
+        frames_true.append(Frame(fi, float(t), Tt, imgs))
+    for cam in CAMERA_NAMES:
+        (tmp / "survey" / "images" / cam).mkdir()
+
+    log(f"simulate: scene {scene.name} ({scene.weather}), {len(scene.containers)} containers, "
+        f"{len(frames)} frames over {traj.duration:.1f} s, {len(image_rel)} images "
+        f"{rig['c2'].camera.width}x{rig['c2'].camera.height}")
+    world = build_world(scene)
+    _STATE.update(world=world, rig=rig, poses=poses, seed=scene.seed, tmp=tmp, image_rel=image_rel,
+                  rays={c: rc.camera.pixel_rays() for c, rc in rig.items()},
+                  rays_ext={c: _extended_rays(rc.camera) for c, rc in rig.items()})
+    tasks = sorted(image_rel)
+    workers = workers or min(os.cpu_count() or 1, 4)
+    results = []
+    try:
+        if workers > 1 and len(tasks) > 1:
+            ctx = mp.get_context("fork")
+            with ctx.Pool(workers) as pool:
+                for i, r in enumerate(pool.imap_unordered(_render_task, tasks, chunksize=1)):
+                    results.append(r)
+                    _progress(log, i + 1, len(tasks), t0)
+        else:
+            for i, task in enumerate(tasks):
+                results.append(_render_task(task))
+                _progress(log, i + 1, len(tasks), t0)
+    finally:
+        _STATE.clear()
+
+    write_rig(tmp / "survey" / "rig.yaml", survey_rig)
+    write_frames(tmp / "survey" / "frames.csv", frames)
+    write_rig(tmp / "truth" / "rig.yaml", rig)
+    write_frames(tmp / "truth" / "frames.csv", frames_true)
+    _write_truth(tmp / "truth", scene, rig, frames_true, results, scene_path)
+
+    for sub in ("survey", "truth"):
+        dst = workspace / sub
+        if dst.exists():
+            shutil.rmtree(dst)
+        os.replace(tmp / sub, dst)
+    shutil.rmtree(tmp)
+    dt = time.time() - t0
+    log(f"simulate: wrote {workspace}/survey and {workspace}/truth in {dt:.1f} s "
+        f"({dt / max(len(tasks), 1):.2f} s per image)")
+    return {"frames": len(frames), "images": len(tasks), "seconds": dt}
+
+
+def _progress(log, done, total, t0):
+    if done == total or done % max(1, total // 10) == 0:
+        el = time.time() - t0
+        log(f"simulate: {done}/{total} images rendered, {el:.0f} s elapsed, "
+            f"about {el / done * (total - done):.0f} s left")
+
+
+def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
+    containers = []
+    tags = []
+    for k, c in enumerate(scene.containers):
+        L, W, H = c.size
+        corners = box_corners([c.center[0], c.center[1], 0.0], (L, W, H), c.yaw)
+        containers.append({
+            "id": c.id, "index": k + 1, "color": [int(v) for v in c.color], "code": c.code,
+            "tag_id": c.tag.id if c.tag else None, "size_class": c.size_class, "size": [L, W, H],
+            "center": [c.center[0], c.center[1], H / 2], "yaw_deg": float(np.degrees(c.yaw)),
+            "corners": corners.round(4).tolist(),
+            "footprint": footprint(c.center, L, W, c.yaw).round(4).tolist()})
+        if c.tag:
+            tags.append(_tag_truth(c))
+    write_json(dst / "containers.json", {"containers": containers})
+    write_json(dst / "tags.json", {"tag_family": "tag36h11", "tags": tags})
+    shutil.copyfile(scene_path, dst / "scene.yaml")
+
+    # COCO boxes and MOT tracks.
+    by_key = {(fi, cam): (stats, trunc) for fi, cam, stats, trunc in results}
+    images, anns = [], []
+    mot = {cam: [] for cam in CAMERA_NAMES}
+    ann_id = 1
+    min_px = 150 * scene.image_scale ** 2
+    for fi, cam in sorted(by_key):
+        stats, trunc = by_key[(fi, cam)]
+        cam_model = rig[cam].camera
+        image_id = len(images) + 1
+        images.append({"id": image_id, "file_name": frames[fi].images[cam], "width": cam_model.width,
+                       "height": cam_model.height, "frame": fi, "camera": cam})
+        for k, st in enumerate(stats):
+            if not st["visible"]:
+                continue
+            frac = st["visible"] / st["unoccluded"] * trunc.get(k, 1.0)
+            x0, y0, x1, y1 = st["visible_box"]
+            if frac < MIN_VISIBLE_FRACTION or st["visible"] < min_px:
+                continue
+            anns.append({"id": ann_id, "image_id": image_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+                         "area": (x1 - x0) * (y1 - y0), "iscrowd": 0, "track_id": k + 1,
+                         "container": scene.containers[k].id, "visibility": round(frac, 4),
+                         "visible_pixels": st["visible"], "full_bbox": [st["full_box"][0], st["full_box"][1],
+                                                                        st["full_box"][2] - st["full_box"][0],
+                                                                        st["full_box"][3] - st["full_box"][1]]})
+            ann_id += 1
+            mot[cam].append((fi + 1, k + 1, x0, y0, x1 - x0, y1 - y0, 1, 1, round(frac, 4)))
+    write_json(dst / "boxes.json", {
+        "info": {"description": f"vat simulated survey {scene.name}: visible container boxes (>= 20 % visible)"},
+        "images": images, "annotations": anns,
+        "categories": [{"id": 1, "name": "container", "supercategory": "asset"}]}, indent=None)
+    for cam, rows in mot.items():
+        rows.sort()
+        (dst / "mot" / f"{cam}.txt").write_text("".join(",".join(str(v) for v in r) + "\n" for r in rows))
+
+
+def _tag_truth(c) -> dict:
+    """Tag pose in vision: origin at the tag centre, x along the tag's right edge as seen
+    from outside, y downwards, z into the container (the OpenCV/aruco marker convention,
+    corner order top-left, top-right, bottom-right, bottom-left)."""
+    L, W, H = c.size
+    face = FACE_OF[c.tag.face]
+    # Local (container frame) axes of the face seen from outside: right, down, inward.
+    right = {"+y": (-1, 0, 0), "-y": (1, 0, 0), "+x": (0, 1, 0), "-x": (0, -1, 0)}[face]
+    outward = {"+y": (0, 1, 0), "-y": (0, -1, 0), "+x": (1, 0, 0), "-x": (-1, 0, 0)}[face]
+    half = {"+y": W / 2, "-y": W / 2, "+x": L / 2, "-x": L / 2}[face]
+    right, outward = np.array(right, float), np.array(outward, float)
+    down = np.array([0.0, 0.0, -1.0])
+    centre_local = outward * half + right * c.tag.offset + np.array([0, 0, c.tag.height])
+    R_local = np.stack([right, down, -outward], axis=1)
+    T_vision_container = make_T(rot_z(c.yaw), [c.center[0], c.center[1], 0.0])
+    T_vision_tag = T_vision_container @ make_T(R_local, centre_local)
+    s = c.tag.size / 2
+    corners_tag = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]])
+    corners = corners_tag @ T_vision_tag[:3, :3].T + T_vision_tag[:3, 3]
+    q, t = quat_t_from_T(T_vision_tag)
+    return {"tag_id": c.tag.id, "container": c.id, "face": c.tag.face, "size": c.tag.size,
+            "center": t.round(5).tolist(), "corners": corners.round(5).tolist(),
+            "T_vision_tag": {"rotation": q.round(9).tolist(), "translation": t.round(6).tolist()}}

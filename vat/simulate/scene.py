@@ -1,0 +1,275 @@
+"""The simulator's scene file (YAML): the yard, the weather, the robot's route.
+
+::
+
+    name: thesis_sunny
+    seed: 7
+    weather: sunny              # sunny | overcast | rain
+    sun: {azimuth_deg: 210, elevation_deg: 38}      # optional; vision frame, azimuth from +x
+    image_scale: 1.0            # 1.0 = 1920x1080; tests use smaller
+    capture: {fps: 1.7, drop_prob: 0.1, image_drop_prob: 0.0}
+    robot: {speed: 0.8, yaw_rate_deg: 30}
+    route: [[0, 0], [26, 0], [26, -8]]             # waypoints (m); turns in place at each
+    noise:                      # errors the survey carries (truth/ keeps the exact values)
+      position_sigma: 0.0       # m, white noise on T_vision_body
+      drift_per_m: 0.0          # m of random-walk position drift per metre walked
+      yaw_drift_deg_per_m: 0.0
+      calib_focal_rel: 0.0      # relative error of fx, fy
+      calib_rot_deg: 0.0        # error of each T_body_camera rotation
+    containers:
+      - id: B1
+        size: 20ft              # 20ft | 40ft | 40ft_hc
+        color: blue             # a name or [r, g, b] 0..255
+        center: [7.0, 5.5]      # centre of the footprint (m)
+        yaw_deg: 0              # direction of the long axis
+        code: MSKU1234565       # ISO 6346, check digit required (or 10 characters, completed)
+        tag: {id: 1, face: right, height: 1.4, offset: 0.0}   # face: left|right|door|front
+    occluders:
+      - {type: car, center: [9, -3.8], yaw_deg: 0, color: silver}
+      - {type: pallet, center: [...]}      # car | pallet | scaffolding | box
+      - {type: box, center: [...], size: [l, w, h], color: ...}
+
+Container local frame: x along the length (``front`` end at +x, ``door`` end at -x),
+y across (``left`` side at +y, ``right`` at -y), z up from the ground.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .. import iso6346
+from ..errors import VatError
+
+# ISO 668 external sizes (length, width, height), metres.
+CONTAINER_SIZES = {
+    "20ft": (6.058, 2.438, 2.591),
+    "40ft": (12.192, 2.438, 2.591),
+    "40ft_hc": (12.192, 2.438, 2.896),
+}
+# ISO 6346 size-type codes painted under the container code.
+SIZE_TYPE_CODES = {"20ft": "22G1", "40ft": "42G1", "40ft_hc": "45G1"}
+
+COLORS = {
+    "blue": (28, 70, 140), "red": (150, 35, 30), "grey": (120, 124, 126), "gray": (120, 124, 126),
+    "yellow": (210, 165, 30), "green": (40, 105, 60), "orange": (200, 90, 25), "white": (215, 215, 210),
+    "brown": (105, 60, 35), "maroon": (100, 25, 30), "teal": (25, 110, 115), "silver": (165, 168, 172),
+    "black": (30, 30, 32), "darkblue": (20, 40, 90),
+}
+WEATHERS = ("sunny", "overcast", "rain")
+FACES = ("left", "right", "door", "front")
+OCCLUDER_TYPES = ("car", "pallet", "scaffolding", "box")
+TAG_SIZE = 0.167  # m, the black square's edge (thesis)
+
+
+@dataclass
+class TagSpec:
+    id: int
+    face: str
+    height: float
+    offset: float = 0.0
+    size: float = TAG_SIZE
+
+
+@dataclass
+class ContainerSpec:
+    id: str
+    size_class: str
+    color: tuple
+    center: tuple
+    yaw: float  # radians
+    code: str | None = None
+    tag: TagSpec | None = None
+
+    @property
+    def size(self):
+        return CONTAINER_SIZES[self.size_class]
+
+
+@dataclass
+class OccluderSpec:
+    type: str
+    center: tuple
+    yaw: float
+    color: tuple
+    size: tuple | None = None
+
+
+@dataclass
+class Scene:
+    name: str
+    seed: int
+    weather: str
+    sun_azimuth: float  # radians
+    sun_elevation: float
+    image_scale: float
+    fps: float
+    drop_prob: float
+    image_drop_prob: float
+    speed: float
+    yaw_rate: float  # rad/s
+    route: np.ndarray  # (K, 2)
+    containers: list[ContainerSpec]
+    occluders: list[OccluderSpec] = field(default_factory=list)
+    noise: dict = field(default_factory=dict)
+    source: str = ""
+
+
+NOISE_KEYS = {"position_sigma": 0.0, "drift_per_m": 0.0, "yaw_drift_deg_per_m": 0.0,
+              "calib_focal_rel": 0.0, "calib_rot_deg": 0.0}
+
+
+def _num(where, d, key, default=None, lo=None, hi=None):
+    if key not in d:
+        if default is None:
+            raise VatError(where, f"field '{key}' is required")
+        return default
+    try:
+        v = float(d[key])
+    except (TypeError, ValueError):
+        raise VatError(where, f"field '{key}' must be a number, got {d[key]!r}") from None
+    if not np.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise VatError(where, f"field '{key}' = {v} is out of range [{lo}, {hi}]")
+    return v
+
+
+def _xy(where, d, key):
+    v = d.get(key)
+    if not isinstance(v, (list, tuple)) or len(v) != 2:
+        raise VatError(where, f"field '{key}' must be [x, y] in metres, got {v!r}")
+    try:
+        out = (float(v[0]), float(v[1]))
+    except (TypeError, ValueError):
+        raise VatError(where, f"field '{key}' must be numbers, got {v!r}") from None
+    if not all(np.isfinite(out)):
+        raise VatError(where, f"field '{key}' is not finite")
+    return out
+
+
+def _color(where, v):
+    if isinstance(v, str):
+        if v.lower() not in COLORS:
+            raise VatError(where, f"field 'color': unknown colour {v!r} (known: {', '.join(sorted(COLORS))})")
+        return COLORS[v.lower()]
+    if isinstance(v, (list, tuple)) and len(v) == 3 and all(isinstance(c, (int, float)) and 0 <= c <= 255 for c in v):
+        return tuple(float(c) for c in v)
+    raise VatError(where, f"field 'color' must be a name or [r, g, b] 0..255, got {v!r}")
+
+
+def load_scene(path) -> Scene:
+    path = Path(path)
+    if not path.is_file():
+        raise VatError(path, "scene file not found")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise VatError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(doc, dict):
+        raise VatError(path, "a scene must be a YAML mapping")
+    return parse_scene(doc, str(path))
+
+
+def parse_scene(doc: dict, where: str = "scene") -> Scene:
+    weather = doc.get("weather", "sunny")
+    if weather not in WEATHERS:
+        raise VatError(where, f"field 'weather': {weather!r} is not one of {', '.join(WEATHERS)}")
+    sun = doc.get("sun") or {}
+    cap = doc.get("capture") or {}
+    robot = doc.get("robot") or {}
+    route = doc.get("route")
+    if not isinstance(route, list) or len(route) < 2:
+        raise VatError(where, "field 'route' must list at least two [x, y] waypoints")
+    pts = []
+    for i, p in enumerate(route):
+        pts.append(_xy(f"{where}: route[{i}]", {"p": p}, "p"))
+    pts = np.array(pts)
+    if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) < 1e-6):
+        raise VatError(f"{where}: route", "two consecutive waypoints are the same")
+    noise_doc = doc.get("noise") or {}
+    for k in noise_doc:
+        if k not in NOISE_KEYS:
+            raise VatError(f"{where}: noise", f"unknown field '{k}' (known: {', '.join(NOISE_KEYS)})")
+    noise = {k: _num(f"{where}: noise", noise_doc, k, v, lo=0.0) for k, v in NOISE_KEYS.items()}
+
+    containers = []
+    seen = set()
+    for i, c in enumerate(doc.get("containers") or []):
+        w = f"{where}: containers[{i}]"
+        if not isinstance(c, dict):
+            raise VatError(w, "must be a mapping")
+        cid = str(c.get("id", f"C{i + 1}"))
+        if cid in seen:
+            raise VatError(w, f"field 'id': {cid} is used twice")
+        seen.add(cid)
+        w = f"{where}: container {cid}"
+        size = c.get("size", "20ft")
+        if size not in CONTAINER_SIZES:
+            raise VatError(w, f"field 'size': {size!r} is not one of {', '.join(CONTAINER_SIZES)}")
+        code = c.get("code")
+        if code is not None:
+            code = str(code).replace(" ", "").upper()
+            if len(code) == 10:
+                try:
+                    code = iso6346.complete(code)
+                except ValueError:
+                    raise VatError(w, f"field 'code': {code!r} is not an ISO 6346 code") from None
+            if not iso6346.is_valid(code):
+                raise VatError(w, f"field 'code': {code!r} is not a valid ISO 6346 code (check digit)")
+        tag = None
+        if c.get("tag") is not None:
+            t = c["tag"]
+            if not isinstance(t, dict) or "id" not in t:
+                raise VatError(w, "field 'tag' must be a mapping with at least 'id'")
+            face = t.get("face", "right")
+            if face not in FACES:
+                raise VatError(w, f"field 'tag.face': {face!r} is not one of {', '.join(FACES)}")
+            tid = int(t["id"])
+            if not 0 <= tid < 587:
+                raise VatError(w, f"field 'tag.id': {tid} is outside tag36h11's 0..586")
+            H = CONTAINER_SIZES[size][2]
+            tag = TagSpec(tid, face, _num(w, t, "height", 1.4, lo=0.15, hi=H - 0.15), _num(w, t, "offset", 0.0),
+                          _num(w, t, "size", TAG_SIZE, lo=0.02, hi=1.0))
+        containers.append(ContainerSpec(cid, size, _color(w, c.get("color", "blue")), _xy(w, c, "center"),
+                                        np.radians(_num(w, c, "yaw_deg", 0.0)), code, tag))
+    if not containers:
+        raise VatError(where, "field 'containers' must list at least one container")
+    tag_ids = [c.tag.id for c in containers if c.tag]
+    if len(tag_ids) != len(set(tag_ids)):
+        raise VatError(where, "two containers carry the same tag ID")
+
+    occluders = []
+    for i, o in enumerate(doc.get("occluders") or []):
+        w = f"{where}: occluders[{i}]"
+        typ = o.get("type") if isinstance(o, dict) else None
+        if typ not in OCCLUDER_TYPES:
+            raise VatError(w, f"field 'type': {typ!r} is not one of {', '.join(OCCLUDER_TYPES)}")
+        size = None
+        if typ == "box":
+            s = o.get("size")
+            if not isinstance(s, (list, tuple)) or len(s) != 3 or not all(float(v) > 0 for v in s):
+                raise VatError(w, "field 'size' must be [length, width, height] > 0 for a box")
+            size = tuple(float(v) for v in s)
+        default_color = {"car": "silver", "pallet": "brown", "scaffolding": "silver", "box": "grey"}[typ]
+        occluders.append(OccluderSpec(typ, _xy(w, o, "center"), np.radians(_num(w, o, "yaw_deg", 0.0)),
+                                      _color(w, o.get("color", default_color)), size))
+
+    return Scene(
+        name=str(doc.get("name", Path(where).stem)),
+        seed=int(doc.get("seed", 0)),
+        weather=weather,
+        sun_azimuth=np.radians(_num(f"{where}: sun", sun, "azimuth_deg", 210.0)),
+        sun_elevation=np.radians(_num(f"{where}: sun", sun, "elevation_deg", 38.0, lo=1.0, hi=90.0)),
+        image_scale=_num(where, doc, "image_scale", 1.0, lo=0.05, hi=2.0),
+        fps=_num(f"{where}: capture", cap, "fps", 1.7, lo=0.01, hi=30.0),
+        drop_prob=_num(f"{where}: capture", cap, "drop_prob", 0.1, lo=0.0, hi=0.9),
+        image_drop_prob=_num(f"{where}: capture", cap, "image_drop_prob", 0.0, lo=0.0, hi=0.9),
+        speed=_num(f"{where}: robot", robot, "speed", 0.8, lo=0.05, hi=3.0),
+        yaw_rate=np.radians(_num(f"{where}: robot", robot, "yaw_rate_deg", 30.0, lo=1.0, hi=180.0)),
+        route=pts,
+        containers=containers,
+        occluders=occluders,
+        noise=noise,
+        source=where,
+    )
