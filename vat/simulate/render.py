@@ -306,36 +306,39 @@ def render(world: World, camera: FisheyeCamera, rays_cam: np.ndarray, T_vision_c
         sub_d[closer] = t[closer]
         hit[r0:r1, c0:c1][closer] = bi
 
-    # Distant buildings: a vertical cylinder around the yard.
+    # Distant buildings: a vertical cylinder around the yard; only rays that reach past the
+    # near yard can meet it.
     bd = world.backdrop
-    oc = o[:2] - bd.center
-    dxy = D[..., :2]
-    a = np.sum(dxy * dxy, axis=-1)
-    bq = 2 * (dxy[..., 0] * oc[0] + dxy[..., 1] * oc[1])
-    cq = oc @ oc - bd.radius ** 2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        tc = ((-bq + np.sqrt(np.maximum(bq * bq - 4 * a * cq, 0))) / (2 * a)).astype(np.float32)
-    zc = o[2] + tc * D[..., 2]
-    px = o[0] + tc * D[..., 0] - bd.center[0]
-    py = o[1] + tc * D[..., 1] - bd.center[1]
-    arc = (np.arctan2(py, px) % (2 * np.pi)) * bd.radius
-    col_i = np.clip((arc * bd.facade.ppm).astype(int), 0, len(bd.skyline) - 1)
-    building = (tc < depth) & (zc < bd.skyline[col_i]) & (a > 1e-9) & valid
-    hit[building] = -3
-    depth[building] = tc[building]
-
     L = world.light
-    img = np.zeros((H, W, 3), np.float32)
-    flat_hit = hit.ravel()
     Df = D.reshape(-1, 3)
     depth_f = depth.ravel()
+    flat_hit = hit.ravel()
+    far = np.nonzero((depth_f > 0.5 * bd.radius) & valid.ravel())[0]
+    Dfar = Df[far]
+    oc = (o[:2] - bd.center).astype(np.float32)
+    a = np.sum(Dfar[:, :2] ** 2, axis=1)
+    bq = 2 * (Dfar[:, 0] * oc[0] + Dfar[:, 1] * oc[1])
+    cq = np.float32(oc @ oc - bd.radius ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tc = (-bq + np.sqrt(np.maximum(bq * bq - 4 * a * cq, 0))) / (2 * a)
+    zc = o[2] + tc * Dfar[:, 2]
+    px = o[0] + tc * Dfar[:, 0] - bd.center[0]
+    py = o[1] + tc * Dfar[:, 1] - bd.center[1]
+    arc = (np.arctan2(py, px) % (2 * np.pi)) * bd.radius
+    col_i = np.clip((arc * bd.facade.ppm).astype(int), 0, len(bd.skyline) - 1)
+    building = (tc < depth_f[far]) & (zc < bd.skyline[col_i]) & (a > 1e-9)
+    bi_ = far[building]
+    flat_hit[bi_] = -3
+    depth_f[bi_] = tc[building]
+
+    img = np.zeros((H, W, 3), np.float32)
     pix_ang = 1.0 / camera.fx
     normals = np.zeros((H * W, 3), np.float32)
     albedo = np.zeros((H * W, 3), np.float32)
     spec_k = np.zeros(H * W, np.float32)
-    P = np.zeros((H * W, 3), np.float32)
-    idx = np.nonzero(flat_hit != -1)[0]
-    P[idx] = o + depth_f[idx, None] * Df[idx]
+    surface = flat_hit != -1
+    P = np.where(surface[:, None], o.astype(np.float32) + np.where(surface, depth_f, 0)[:, None] * Df, 0).astype(
+        np.float32)
 
     # Ground.
     gi = np.nonzero(flat_hit == -2)[0]
@@ -379,37 +382,38 @@ def render(world: World, camera: FisheyeCamera, rays_cam: np.ndarray, T_vision_c
         spec_k[ii] = box.specular
 
     # Buildings.
-    bi_ = np.nonzero(flat_hit == -3)[0]
     if len(bi_):
         fp = depth_f[bi_] * pix_ang
-        bu = arc.ravel()[bi_]
-        bv = bd.height_m - zc.ravel()[bi_]
-        albedo[bi_] = _srgb_to_lin(np.clip(sample(bd.facade, bu, bv, fp)[:, :3] / 255.0, 0, 1))
-        nb = -np.stack([px.ravel()[bi_], py.ravel()[bi_], np.zeros(len(bi_))], axis=1)
+        albedo[bi_] = _srgb_to_lin(np.clip(sample(bd.facade, arc[building], bd.height_m - zc[building], fp)[:, :3]
+                                           / 255.0, 0, 1))
+        nb = -np.stack([px[building], py[building], np.zeros(len(bi_), np.float32)], axis=1)
         normals[bi_] = nb / np.linalg.norm(nb, axis=1, keepdims=True)
 
-    lit = np.nonzero(flat_hit != -1)[0]
     sun_vis = np.ones(H * W, np.float32)
     if L.shadow_strength > 0:
         sun_vis = _shadows(world, camera, cam_from_world, P, normals, flat_hit, H, W)
-    nd = np.clip(normals[lit] @ L.sun_dir, 0, None).astype(np.float32)
+    sun_dir = L.sun_dir.astype(np.float32)
+    nd = np.clip(normals @ sun_dir, 0, None)
     # Sky light: more from above, and more from the sun's side of the sky, so corrugation
     # still shows on walls in shade.
-    s_h = np.array([L.sun_dir[0], L.sun_dir[1], 0.0]) / max(np.hypot(L.sun_dir[0], L.sun_dir[1]), 1e-6)
-    sky_w = ((0.55 + 0.45 * normals[lit, 2]) * (0.8 + 0.2 * (normals[lit] @ s_h)))[:, None]
-    shade = L.ambient * sky_w + L.sun * (nd * (1 - L.shadow_strength * (1 - sun_vis[lit])))[:, None]
-    rad = albedo[lit] * shade
+    s_h = np.array([L.sun_dir[0], L.sun_dir[1], 0.0], np.float32) / max(np.hypot(L.sun_dir[0], L.sun_dir[1]), 1e-6)
+    sky_w = ((0.55 + 0.45 * normals[:, 2]) * (0.8 + 0.2 * (normals @ s_h)))[:, None]
+    shade = L.ambient.astype(np.float32) * sky_w + \
+        L.sun.astype(np.float32) * (nd * (1 - L.shadow_strength * (1 - sun_vis)))[:, None]
+    rad = albedo * shade
     # Specular highlight (painted steel; wet asphalt in rain): Blinn-Phong.
-    hv = L.sun_dir[None] - Df[lit]
-    hv /= np.linalg.norm(hv, axis=1, keepdims=True)
-    sp = np.clip(np.sum(normals[lit] * hv, axis=1), 0, 1) ** L.shininess
-    rad += (spec_k[lit] * L.specular * sp * sun_vis[lit])[:, None] * L.sun
+    spec_on = np.nonzero(spec_k > 0)[0]
+    if len(spec_on):
+        hv = sun_dir[None] - Df[spec_on]
+        hv /= np.linalg.norm(hv, axis=1, keepdims=True)
+        sp = np.clip(np.sum(normals[spec_on] * hv, axis=1), 0, 1) ** L.shininess
+        rad[spec_on] += (spec_k[spec_on] * L.specular * sp * sun_vis[spec_on])[:, None] * L.sun.astype(np.float32)
     # Aerial haze towards the horizon colour.
-    hz = (1 - np.exp(-depth_f[lit] / 400.0 * L.haze * 10))[:, None]
-    rad = rad * (1 - hz) + L.sky_horizon * 1.1 * hz
+    hz = (1 - np.exp(np.where(surface, depth_f, 0) * np.float32(-L.haze * 10 / 400.0)))[:, None]
+    rad = rad * (1 - hz) + (L.sky_horizon * 1.1).astype(np.float32) * hz
     flat_img = img.reshape(-1, 3)
-    flat_img[lit] = rad
-    sky_i = np.nonzero(flat_hit == -1)[0]
+    flat_img[:] = rad
+    sky_i = np.nonzero(~surface)[0]
     flat_img[sky_i] = _sky(world, Df[sky_i])
 
     img = _camera_effects(img, camera, rays_cam, L, cam_from_world, valid, rng)
@@ -477,13 +481,13 @@ def _shadows(world: World, camera, cam_from_world, P, normals, flat_hit, H, W) -
         if reg is None:
             continue
         r0, r1, c0, c1 = reg
-        rr, cc = np.mgrid[r0:r1, c0:c1]
-        idx = (rr * W + cc).ravel()
         lo, hi = vol.min(axis=0), vol.max(axis=0)
-        Pi = P[idx]
-        cand = surf[idx] & (flat_hit[idx] != bi) & (Pi[:, 2] < hi[2]) & \
-            (Pi[:, 0] >= lo[0]) & (Pi[:, 0] <= hi[0]) & (Pi[:, 1] >= lo[1]) & (Pi[:, 1] <= hi[1])
-        idx = idx[cand]
+        P2 = P.reshape(H, W, 3)[r0:r1, c0:c1]
+        h2 = flat_hit.reshape(H, W)[r0:r1, c0:c1]
+        cand = surf.reshape(H, W)[r0:r1, c0:c1] & (h2 != bi) & (P2[..., 2] < hi[2]) & \
+            (P2[..., 0] >= lo[0]) & (P2[..., 0] <= hi[0]) & (P2[..., 1] >= lo[1]) & (P2[..., 1] <= hi[1])
+        rr, cc = np.nonzero(cand)
+        idx = (rr + r0) * W + (cc + c0)
         if not len(idx):
             continue
         origin = P[idx] + 0.01 * normals[idx]
@@ -523,7 +527,7 @@ def _camera_effects(img, camera: FisheyeCamera, rays_cam, L: Lighting, cam_from_
     img = 0.5 + (img - 0.5) * L.contrast
     img = cv2.GaussianBlur(img, (0, 0), 0.55 * max(W / 1920, 0.35))
     out = img * 255.0
-    out += rng.normal(0, 1.6, out.shape[:2])[..., None].astype(np.float32) + \
-        rng.normal(0, 1.0, out.shape).astype(np.float32) * np.sqrt(np.clip(out, 0, 255) / 64.0)
+    out += 1.6 * rng.standard_normal(out.shape[:2], dtype=np.float32)[..., None] + \
+        rng.standard_normal(out.shape, dtype=np.float32) * np.sqrt(np.clip(out, 0, 255) / 64.0)
     out[~valid] = 0
     return np.clip(out, 0, 255).astype(np.uint8)

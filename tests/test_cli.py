@@ -1,0 +1,50 @@
+"""The command line as a user meets it, including one small end-to-end survey."""
+import subprocess
+import sys
+
+from vat.cli import main
+
+from conftest import SCENES, shared
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "vat.cli", *map(str, args)], capture_output=True, text=True)
+
+
+def test_help_lists_the_stages():
+    r = run("--help")
+    assert r.returncode == 0
+    for word in ("simulate", "run", "track", "evaluate", "demo", "undistort -> detect -> track"):
+        assert word in r.stdout
+
+
+def test_errors_are_one_line(tmp_path):
+    r = run("simulate", tmp_path / "missing.yaml", tmp_path / "ws")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == f"vat: error: {tmp_path / 'missing.yaml'}: scene file not found"
+    r = run("run", tmp_path, "--set", "track.nope=1")
+    assert r.returncode == 2 and "unknown setting 'track.nope'" in r.stderr
+
+
+def test_end_to_end_tiny_survey(tmp_path, capsys):
+    """Simulate a survey, check it, run the pipeline on it; re-running the demo reuses it."""
+    ws = tmp_path / "demo"
+    assert main(["demo", "--scene", "tiny", "--workspace", str(ws)]) == 0
+    out = capsys.readouterr().out
+    assert "simulate: wrote" in out and "run: stages run:" in out
+    assert (ws / "survey" / "frames.csv").is_file() and (ws / "truth" / "boxes.json").is_file()
+    assert main(["demo", "--scene", "tiny", "--workspace", str(ws)]) == 0
+    assert "reusing the simulated survey" in capsys.readouterr().out
+    assert main(["check", str(ws)]) == 0
+    # simulate refuses to overwrite without being told to
+    assert main(["simulate", str(SCENES / "tiny.yaml"), str(ws)]) == 2
+
+
+def test_track_a_mot_detection_file(tmp_path):
+    det = shared("mot", "TUD-Campus", "det.txt")
+    gt = shared("mot", "TUD-Campus", "gt.txt")
+    out = tmp_path / "tracks.txt"
+    r = run("track", "--mot-det", det, "--out", out, "--preset", "sort")
+    assert r.returncode == 0, r.stderr
+    r = run("evaluate", "--mot-gt", gt, "--mot-res", out)
+    assert r.returncode == 0 and "62.7" in r.stdout

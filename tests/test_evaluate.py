@@ -1,0 +1,73 @@
+"""Inventory metrics (thesis section 3.4.7) on hand-made inventories."""
+import json
+
+import numpy as np
+import pytest
+
+from vat.evaluate import evaluate_workspace, format_inventory_table, score_inventory
+from vat.errors import VatError
+from vat.geometry import footprint
+
+
+def truth():
+    cs = []
+    for i, (cid, x, y, yaw, tag) in enumerate([("B1", 0, 5, 0, 1), ("R1", 10, -5, 0, 2), ("G1", 20, 5, 90, None)]):
+        cs.append({"id": cid, "index": i + 1, "center": [x, y, 1.3], "yaw_deg": yaw, "tag_id": tag,
+                   "code": None, "footprint": footprint((x, y), 6.058, 2.438, np.radians(yaw)).tolist()})
+    tags = [{"tag_id": 1, "container": "B1", "center": [0, 3.78, 1.4]},
+            {"tag_id": 2, "container": "R1", "center": [10, -3.78, 1.4]}]
+    return cs, tags
+
+
+def model(x, y, yaw=0.0, tag=None):
+    return {"center": [x, y, 1.3], "heading_deg": yaw, "tag_id": tag,
+            "footprint": footprint((x, y), 6.058, 2.438, np.radians(yaw)).tolist()}
+
+
+def test_perfect_inventory():
+    cs, tags = truth()
+    m = score_inventory([model(0, 5, 0, 1), model(10, -5, 180, 2), model(20, 5, 90)], cs, tags)
+    assert m["LA"] == 1 and m["LAGT"] == 1 and m["IDA"] == 1 and m["DM"] == 0
+    assert m["count_error"] == 0 and m["false_containers"] == 0
+    assert m["mean_position_error_m"] == pytest.approx(0) and m["mean_heading_error_deg"] == pytest.approx(0)
+
+
+def test_duplicates_false_and_missed():
+    cs, tags = truth()
+    models = [model(0.3, 5.1, 3, 1), model(1.5, 5.0, 0),  # B1 twice: one duplicate
+              model(40, 40),  # nowhere near any container
+              model(10.2, -5.0, 0, 7)]  # R1 with a wrong tag
+    m = score_inventory(models, cs, tags)
+    assert m["localized"] == 2 and m["LA"] == pytest.approx(2 / 3)
+    assert m["DM"] == 1 and m["false_containers"] == 1 and m["count_error"] == 1
+    assert m["identified"] == 1 and m["IDA"] == 0.5
+    assert m["localized_with_tag"] == 2
+    assert m["mean_position_error_m"] == pytest.approx((np.hypot(0.3, 0.1) + 0.2) / 2)
+    assert m["mean_heading_error_deg"] == pytest.approx(1.5)
+    table = format_inventory_table(m, "sunny")
+    assert "LA (localized / all)" in table and "2/3" in table and "0.80" in table
+
+
+def test_sphere_models_use_their_radius_for_lagt():
+    cs, tags = truth()
+    far = {"center": [0, 6.5, 1.3], "radius": 1.5, "tag_id": 1}  # tag 2.8 m away: outside
+    near = {"center": [10, -4.5, 1.3], "radius": 1.5, "tag_id": None}  # tag 0.7 m away: inside
+    m = score_inventory([far, near], cs, tags)
+    assert m["localized"] == 2 and m["localized_with_tag"] == 1
+
+
+def test_evaluate_workspace_writes_metrics(tmp_path):
+    cs, tags = truth()
+    (tmp_path / "truth").mkdir()
+    (tmp_path / "truth" / "containers.json").write_text(json.dumps({"containers": cs}))
+    (tmp_path / "truth" / "tags.json").write_text(json.dumps({"tags": tags}))
+    with pytest.raises(VatError, match="inventory stage has not run"):
+        evaluate_workspace(tmp_path, log=lambda *a: None)
+    (tmp_path / "inventory.json").write_text(json.dumps({"containers": [model(0, 5, 0, 1)]}))
+    out = []
+    m = evaluate_workspace(tmp_path, log=out.append)
+    assert json.loads((tmp_path / "report" / "metrics.json").read_text())["LA"] == m["LA"]
+    assert "LA" in out[0]
+    (tmp_path / "inventory.json").write_text('{"containers": [{"center": "here"}]}')
+    with pytest.raises(VatError, match="center"):
+        evaluate_workspace(tmp_path, log=lambda *a: None)
