@@ -110,7 +110,7 @@ def test_rendered_tags_are_detected_at_their_true_corners(full_res, cam, tag_id,
     img, _, camera, T_vision_camera = view(cam, t)
     gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
     params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), params)
     corners, ids, _ = det.detectMarkers(gray)
     assert ids is not None and tag_id in ids.ravel(), f"tag {tag_id} not detected in {cam}"

@@ -5,6 +5,7 @@
 name: yard_rows
 seed: 41
 weather: sunny
+ground: concrete
 sun: {azimuth_deg: 160, elevation_deg: 42}
 image_scale: 1.0
 capture: {fps: 1.7, drop_prob: 0.1}

@@ -87,7 +87,7 @@ def build_world(scene: Scene) -> World:
         else:
             boxes.append(Box(o.center, 0.0, o.size, o.yaw, {}, generic_texture(o.color, rng, "steel"), specular=0.3))
     centre = scene.route.mean(axis=0)
-    return World(boxes, ground_textures(rng), backdrop(rng, centre), lighting_for(scene.weather, scene.sun_azimuth,
+    return World(boxes, ground_textures(rng, scene.ground), backdrop(rng, centre), lighting_for(scene.weather, scene.sun_azimuth,
                                                                                   scene.sun_elevation),
                  len(scene.containers))
 

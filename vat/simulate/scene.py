@@ -5,6 +5,7 @@
     name: thesis_sunny
     seed: 7
     weather: sunny              # sunny | overcast | rain
+    ground: asphalt             # asphalt | concrete
     sun: {azimuth_deg: 210, elevation_deg: 38}      # optional; vision frame, azimuth from +x
     image_scale: 1.0            # 1.0 = 1920x1080; tests use smaller
     capture: {fps: 1.7, drop_prob: 0.1, image_drop_prob: 0.0}
@@ -59,6 +60,7 @@ COLORS = {
     "black": (30, 30, 32), "darkblue": (20, 40, 90),
 }
 WEATHERS = ("sunny", "overcast", "rain")
+GROUNDS = ("asphalt", "concrete")
 FACES = ("left", "right", "door", "front")
 OCCLUDER_TYPES = ("car", "pallet", "scaffolding", "box")
 TAG_SIZE = 0.167  # m, the black square's edge (thesis)
@@ -102,6 +104,7 @@ class Scene:
     name: str
     seed: int
     weather: str
+    ground: str
     sun_azimuth: float  # radians
     sun_elevation: float
     image_scale: float
@@ -175,6 +178,9 @@ def parse_scene(doc: dict, where: str = "scene") -> Scene:
     weather = doc.get("weather", "sunny")
     if weather not in WEATHERS:
         raise VatError(where, f"field 'weather': {weather!r} is not one of {', '.join(WEATHERS)}")
+    ground = doc.get("ground", "asphalt")
+    if ground not in GROUNDS:
+        raise VatError(where, f"field 'ground': {ground!r} is not one of {', '.join(GROUNDS)}")
     sun = doc.get("sun") or {}
     cap = doc.get("capture") or {}
     robot = doc.get("robot") or {}
@@ -259,6 +265,7 @@ def parse_scene(doc: dict, where: str = "scene") -> Scene:
         name=str(doc.get("name", Path(where).stem)),
         seed=int(doc.get("seed", 0)),
         weather=weather,
+        ground=ground,
         sun_azimuth=np.radians(_num(f"{where}: sun", sun, "azimuth_deg", 210.0)),
         sun_elevation=np.radians(_num(f"{where}: sun", sun, "elevation_deg", 38.0, lo=1.0, hi=90.0)),
         image_scale=_num(where, doc, "image_scale", 1.0, lo=0.05, hi=2.0),

@@ -150,6 +150,7 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
         # CSC plate and small notices.
         px, py = int(rng.uniform(0.15, 0.3) * w), int(h - 0.6 * ppm)
         cv2.rectangle(img, (px, py), (px + int(0.25 * ppm), py + int(0.16 * ppm)), (190, 190, 185), -1)
+        _clear_tag_patch(img, spec, face, L, H, base, ppm)
         img = _weather(img, rng, ppm)
         out[face] = _pack(img, slope)
 
@@ -184,6 +185,7 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
         # Data panel on the left door (tare, max gross): rows of small text.
         for i, line in enumerate(("MAX GROSS 30480 KG", "TARE 2200 KG", "NET 28280 KG")):
             _text(img, line, (int(0.08 * ppm), int(0.5 * ppm) + i * int(0.08 * ppm)), int(0.05 * ppm), ink, 1)
+    _clear_tag_patch(img, spec, "-x", W, H, base, ppm)
     img = _weather(img, rng, ppm)
     out["-x"] = _pack(img, slope)
 
@@ -196,6 +198,20 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
     roof = _weather(roof, rng, ppm / 2, amount=1.5)
     out["+z"] = _pack(roof, np.zeros((h, w), np.float32), ppm / 2)
     return out
+
+
+_TAG_FACES = {"left": "+y", "right": "-y", "door": "-x", "front": "+x"}
+
+
+def _clear_tag_patch(img, spec: ContainerSpec, face: str, face_width: float, H: float, base, ppm: float):
+    """Paint over markings where the tag is stuck on, as one would pick a clean spot."""
+    if not spec.tag or _TAG_FACES[spec.tag.face] != face:
+        return
+    u, v = face_width / 2 + spec.tag.offset, H - spec.tag.height
+    r = spec.tag.size * 1.1
+    x0, x1 = int((u - r) * ppm), int((u + r) * ppm)
+    y0, y1 = int((v - r) * ppm), int((v + r) * ppm)
+    img[max(y0, 0):y1, max(x0, 0):x1] = base
 
 
 def _pack(img_bgr: np.ndarray, slope: np.ndarray, ppm: float = 128.0, wrap: bool = False) -> Texture:
@@ -224,12 +240,19 @@ def _wrapped(draw, n):
             draw(dx, dy)
 
 
-def ground_textures(rng: np.random.Generator) -> tuple[Texture, Texture]:
-    """Asphalt: a fine 16 m tile (aggregate, cracks, stains) and a coarse 128 m tile of
-    large-scale variation that breaks the fine tile's repetition.  Both tile seamlessly."""
+def ground_textures(rng: np.random.Generator, kind: str = "asphalt") -> tuple[Texture, Texture]:
+    """Asphalt or concrete: a fine 16 m tile (aggregate, cracks, stains; concrete also has
+    slab joints every 4 m) and a coarse 128 m tile of large-scale variation that breaks the
+    fine tile's repetition.  Both tile seamlessly."""
     n, ppm = 2048, 128.0
-    g = 92 + 9 * periodic_noise(n, rng, beta=2.2) + 7 * periodic_noise(n, rng, beta=0.6, cutoff=200)
+    base = 92 if kind == "asphalt" else 150
+    g = base + 9 * periodic_noise(n, rng, beta=2.2) + 7 * periodic_noise(n, rng, beta=0.6, cutoff=200)
     img = np.dstack([g * 0.98, g, g * 1.01]).astype(np.float32)
+    if kind == "concrete":
+        img *= np.array([0.97, 1.0, 1.03], np.float32)  # slightly warm
+        for k in range(0, n, int(4 * ppm)):
+            img[:, k:k + 2] *= 0.6
+            img[k:k + 2, :] *= 0.6
     for _ in range(40):  # cracks
         pts = [rng.uniform(0, n, 2)]
         for _ in range(int(rng.integers(4, 14))):
