@@ -295,3 +295,9 @@ def read_image(survey: Survey, frame: Frame, cam: str, flags=None) -> np.ndarray
     if img is None:
         raise VatError(p, f"cannot be read as an image (frame {frame.index}, camera {cam})")
     return img
+
+
+def image_id(frame_index: int, cam: str) -> int:
+    """The COCO image id of one survey image (frame index, camera): the same number in
+    ``truth/boxes.json`` and in ``detections/``, so the two can be scored together."""
+    return frame_index * len(CAMERA_NAMES) + CAMERA_NAMES.index(cam) + 1

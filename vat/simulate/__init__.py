@@ -27,7 +27,7 @@ import yaml
 from ..errors import VatError
 from ..geometry import box_corners, footprint, invert_T, make_T, quat_t_from_T, rot_z
 from ..io import write_json
-from ..survey import CAMERA_NAMES, Frame, write_frames, write_rig
+from ..survey import CAMERA_NAMES, Frame, image_id, write_frames, write_rig
 from .render import Box, Tag, World, lighting_for, render
 from .route import capture_times, noisy_poses, noisy_rig, plan_trajectory, spot_cam_rig
 from .scene import Scene, load_scene
@@ -250,8 +250,8 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
     for fi, cam in sorted(by_key):
         stats, trunc = by_key[(fi, cam)]
         cam_model = rig[cam].camera
-        image_id = len(images) + 1
-        images.append({"id": image_id, "file_name": frames[fi].images[cam], "width": cam_model.width,
+        img_id = image_id(fi, cam)
+        images.append({"id": img_id, "file_name": frames[fi].images[cam], "width": cam_model.width,
                        "height": cam_model.height, "frame": fi, "camera": cam})
         for k, st in enumerate(stats):
             if not st["visible"]:
@@ -260,7 +260,7 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
             x0, y0, x1, y1 = st["visible_box"]
             if frac < MIN_VISIBLE_FRACTION or st["visible"] < min_px:
                 continue
-            anns.append({"id": ann_id, "image_id": image_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+            anns.append({"id": ann_id, "image_id": img_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
                          "area": (x1 - x0) * (y1 - y0), "iscrowd": 0, "track_id": k + 1,
                          "container": scene.containers[k].id, "visibility": round(frac, 4),
                          "visible_pixels": st["visible"], "full_bbox": [st["full_box"][0], st["full_box"][1],
