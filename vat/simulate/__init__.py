@@ -223,6 +223,22 @@ def _progress(log, done, total, t0):
             f"about {el / done * (total - done):.0f} s left")
 
 
+def labelled_boxes(stats, trunc, min_px):
+    """The containers of one rendered image that get a truth box, by the thesis' VOC rule
+    (at least 20 % visible, not tiny): yields (container index, render stats, visible fraction)."""
+    for k, st in enumerate(stats):
+        if not st["visible"]:
+            continue
+        frac = st["visible"] / st["unoccluded"] * trunc.get(k, 1.0)
+        if frac >= MIN_VISIBLE_FRACTION and st["visible"] >= min_px:
+            yield k, st, frac
+
+
+def view_truncation(world: World, camera, T_vision_camera) -> dict:
+    """Per container, the fraction of its silhouette inside the image (for ``labelled_boxes``)."""
+    return _truncation(world, camera, _extended_rays(camera), T_vision_camera)
+
+
 def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
     containers = []
     tags = []
@@ -253,13 +269,8 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
         img_id = image_id(fi, cam)
         images.append({"id": img_id, "file_name": frames[fi].images[cam], "width": cam_model.width,
                        "height": cam_model.height, "frame": fi, "camera": cam})
-        for k, st in enumerate(stats):
-            if not st["visible"]:
-                continue
-            frac = st["visible"] / st["unoccluded"] * trunc.get(k, 1.0)
+        for k, st, frac in labelled_boxes(stats, trunc, min_px):
             x0, y0, x1, y1 = st["visible_box"]
-            if frac < MIN_VISIBLE_FRACTION or st["visible"] < min_px:
-                continue
             anns.append({"id": ann_id, "image_id": img_id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
                          "area": (x1 - x0) * (y1 - y0), "iscrowd": 0, "track_id": k + 1,
                          "container": scene.containers[k].id, "visibility": round(frac, 4),
