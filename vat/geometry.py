@@ -14,6 +14,7 @@ Conventions (the same as Spot's SDK and COLMAP):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -138,6 +139,15 @@ def cam_from_world(T_vision_body, T_body_camera) -> np.ndarray:
 # ---------------------------------------------------------------------- fisheye model
 
 
+@lru_cache(maxsize=256)
+def _max_theta(k1, k2, k3, k4) -> float:
+    th = np.linspace(0, np.pi * 0.999, 4000)
+    t2 = th * th
+    d = np.diff(th * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))))
+    bad = np.nonzero(d <= 0)[0]
+    return float(th[bad[0]] if len(bad) else th[-1])
+
+
 @dataclass(frozen=True)
 class FisheyeCamera:
     """An ``OPENCV_FISHEYE`` camera: equidistant projection with the polynomial
@@ -175,10 +185,7 @@ class FisheyeCamera:
     def max_theta(self) -> float:
         """Largest incidence angle (radians) where theta_d(theta) is still increasing, capped
         just below 180 degrees: beyond it the model is not invertible."""
-        th = np.linspace(0, np.pi * 0.999, 4000)
-        d = np.diff(self.distort_theta(th))
-        bad = np.nonzero(d <= 0)[0]
-        return float(th[bad[0]] if len(bad) else th[-1])
+        return _max_theta(self.k1, self.k2, self.k3, self.k4)
 
     def project(self, points_cam) -> tuple[np.ndarray, np.ndarray]:
         """Project (N, 3) points in the camera frame to (N, 2) pixels.

@@ -1,0 +1,126 @@
+"""Container models on synthetic clouds with exact truth: points on the walls a robot
+walking along a route would see, with noise and outliers, and the track boxes it would draw."""
+import numpy as np
+import pytest
+
+from vat.config import ModelConfig
+from vat.geometry import box_corners, heading_error_deg, invert_T, make_T
+from vat.model import (SIZE_CLASSES, Observation, Sphere, TrackCloud, _projected_box, build_models, estimate_yaw,
+                       fit_cuboid, fit_sphere_ransac, merge_spheres, sphere_overlap)
+from vat.simulate.route import spot_cam_rig
+
+RIG = spot_cam_rig(1.0)
+
+
+def visible_points(rng, centre, yaw, size, cam_centres, n=300, noise=0.02, outliers=0.05):
+    L, W, H = size
+    c, s = np.cos(yaw), np.sin(yaw)
+    pts = []
+    for (nx, ny), off, width in (((1, 0), L / 2, W), ((-1, 0), L / 2, W), ((0, 1), W / 2, L), ((0, -1), W / 2, L)):
+        nw = np.array([c * nx - s * ny, s * nx + c * ny])
+        fc = np.asarray(centre, float) + nw * off
+        if not any(np.dot(cc[:2] - fc, nw) > 0.5 for cc in cam_centres):
+            continue
+        t = np.array([-nw[1], nw[0]])
+        a = rng.uniform(-width / 2, width / 2, n)
+        z = rng.uniform(0.2, H - 0.1, n)
+        pts.append(np.c_[fc[0] + t[0] * a, fc[1] + t[1] * a, z])
+    P = np.concatenate(pts)
+    P += rng.normal(0, noise, P.shape)
+    out = rng.uniform(-2, 2, (int(len(P) * outliers), 3)) + [centre[0], centre[1], 1.3]
+    return np.concatenate([P, out])
+
+
+def track(rng, name, centre, yaw, size_class, cam, xs=np.arange(-4, 16, 0.6), ids=None, **kw):
+    size = SIZE_CLASSES[size_class]
+    corners = box_corners([centre[0], centre[1], 0], size, yaw)
+    obs = []
+    for x in xs:
+        rc = RIG[cam]
+        cfw = invert_T(make_T(np.eye(3), [x, 0, 0.52]) @ rc.T_body_camera)
+        ob = Observation(rc.camera, cfw, None, invert_T(cfw)[:3, 3])
+        pb = _projected_box(ob, corners)
+        if pb is None or (pb[0] <= 0 and pb[2] >= rc.camera.width):
+            continue
+        ob.box = pb
+        obs.append(ob)
+    P = visible_points(rng, centre, yaw, size, [o.centre for o in obs], **kw)
+    pid = ids if ids is not None else rng.integers(10 ** 6, 10 ** 7, len(P))
+    return TrackCloud(name, P, pid[:len(P)] if len(pid) >= len(P) else np.r_[pid, rng.integers(10 ** 7, 10 ** 8, len(P) - len(pid))], obs)
+
+
+@pytest.mark.parametrize("centre, yaw_deg, size_class, cam", [
+    ((5.0, 5.8), 0.0, "20ft", "c1"), ((9.5, -7.2), 3.0, "40ft", "c3"),
+    ((14.5, 6.6), 90.0, "20ft", "c1"), ((20.0, -7.0), -10.0, "40ft_hc", "c3")])
+def test_cuboid_fit_recovers_the_container(centre, yaw_deg, size_class, cam):
+    rng = np.random.default_rng(1)
+    t = track(rng, "c1:1", centre, np.radians(yaw_deg), size_class, cam)
+    fit = fit_cuboid(t.xyz, t.observations, ground_z=0.0)
+    assert fit.size_class == size_class
+    assert np.linalg.norm(fit.centre[:2] - centre) < 0.10
+    assert heading_error_deg(fit.yaw, np.radians(yaw_deg)) < 1.0
+    assert fit.residual_m < 0.05
+
+
+def test_estimate_yaw_modulo_90():
+    rng = np.random.default_rng(2)
+    for deg in (0.0, 17.0, 44.0, 71.5):
+        a = np.radians(deg)
+        u = np.r_[rng.uniform(-3, 3, 200), np.full(100, 3.0)]
+        v = np.r_[np.full(200, -1.2), rng.uniform(-1.2, 1.2, 100)]
+        xy = np.c_[np.cos(a) * u - np.sin(a) * v, np.sin(a) * u + np.cos(a) * v] + rng.normal(0, 0.01, (300, 2))
+        assert heading_error_deg(estimate_yaw(xy), a, 90.0) < 0.5
+
+
+def test_tight_row_is_not_merged_and_one_container_seen_twice_is():
+    rng = np.random.default_rng(3)
+    W = SIZE_CLASSES["20ft"][1]
+    # three 20 ft containers side by side, 0.25 m apart, door ends towards the route
+    tracks = [track(rng, f"c1:{k}", (2.0 + k * (W + 0.25), 7.03), np.pi / 2, "20ft", "c1", xs=np.arange(-6, 10, 0.6))
+              for k in range(3)]
+    # the middle one also seen by a second camera's track, sharing 3D points with the first
+    shared = tracks[1].point_ids[:150]
+    tracks.append(track(rng, "c0:9", (2.0 + 1 * (W + 0.25), 7.03), np.pi / 2, "20ft", "c0", ids=shared,
+                        xs=np.arange(0, 14, 0.6)))
+    models = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None)
+    assert len(models) == 3
+    centres = sorted(m["center"][0] for m in models)
+    assert np.allclose(centres, [2.0 + k * (W + 0.25) for k in range(3)], atol=0.15)
+    merged = next(m for m in models if len(m["tracks"]) == 2)
+    assert merged["tracks"] == ["c0:9", "c1:1"] and merged["cameras"] == ["c0", "c1"]
+
+
+def test_different_identities_are_never_merged():
+    rng = np.random.default_rng(4)
+    a = track(rng, "c1:1", (5.0, 5.8), 0.0, "20ft", "c1")
+    b = track(rng, "c2:2", (5.0, 5.8), 0.0, "20ft", "c1", ids=a.point_ids)
+    a.tag_id, b.tag_id = 1, 2
+    assert len(build_models([a, b], 0.0, ModelConfig(), log=lambda *a: None)) == 2
+    b.tag_id = 1
+    models = build_models([a, b], 0.0, ModelConfig(), log=lambda *a: None)
+    assert len(models) == 1 and models[0]["tag_id"] == 1
+
+
+def test_sphere_ransac_and_overlap():
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(300, 3))
+    P = d / np.linalg.norm(d, axis=1, keepdims=True) * 1.4 + [3, 4, 1.3] + rng.normal(0, 0.02, (300, 3))
+    s = fit_sphere_ransac(np.r_[P, rng.uniform(-5, 5, (30, 3))])
+    assert s is not None and abs(s.radius - 1.4) < 0.05 and np.linalg.norm(s.centre - [3, 4, 1.3]) < 0.05
+    assert fit_sphere_ransac(P * 3) is None  # radius 4.2 is outside the thesis' 1.0 .. 1.8 m
+    a, b = Sphere(np.zeros(3), 1.5, 50), Sphere(np.array([1.0, 0, 0]), 1.5, 50)
+    assert sphere_overlap(a, a) == pytest.approx(1.0)
+    assert sphere_overlap(a, Sphere(np.array([3.1, 0, 0]), 1.5, 50)) == 0.0
+    # lens of two equal spheres at distance d: pi (4r + d)(2r - d)^2 / 12
+    assert sphere_overlap(a, b) == pytest.approx(np.pi * (6 + 1) * 2 ** 2 / 12 / (4 / 3 * np.pi * 1.5 ** 3))
+    models = merge_spheres([P, P + [0.3, 0, 0], P + [10, 0, 0]], ModelConfig())
+    assert sorted(len(idx) for _, idx in models) == [1, 2]
+
+
+def test_sphere_mode_in_build_models():
+    rng = np.random.default_rng(6)
+    tracks = [track(rng, "c1:1", (5.0, 5.8), 0.0, "20ft", "c1")]
+    d = rng.normal(size=(200, 3))
+    tracks[0].xyz = d / np.linalg.norm(d, axis=1, keepdims=True) * 1.3 + [5, 5.8, 1.5]
+    models = build_models(tracks, 0.0, ModelConfig(kind="sphere"), log=lambda *a: None)
+    assert len(models) == 1 and models[0]["radius"] == pytest.approx(1.3, abs=0.05)

@@ -1,0 +1,151 @@
+"""Benchmark and score the reconstruction stage.
+
+    .venv/bin/python tools/bench_reconstruct.py WORKSPACE [--tracks DIR] [--set key=value ...]
+    .venv/bin/python tools/bench_reconstruct.py --strecha SCENE_DIR WORKSPACE [--scale 0.5]
+
+Runs ``vat.reconstruct.reconstruct`` and prints the time per step (features, matching,
+triangulation, bundle adjustment), images/s, points and mean reprojection error.  When
+the workspace has ``truth/containers.json`` (a simulated survey) it also prints the
+distance of the points to the true container surfaces (all points and per track, whose
+MOT id is the container index), the points per container, and, for every occluder of
+type ``car`` in ``truth/scene.yaml``, how many points inside the car were assigned to a
+track.  ``--json PATH`` writes all of it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from vat.config import ReconstructConfig  # noqa: E402
+from vat.geometry import box_corners  # noqa: E402
+from vat.reconstruct import DEFAULTS, distance_to_box_surface, read_cloud_ply, reconstruct  # noqa: E402
+
+CAR_SIZE = (4.4, 1.8, 1.5)  # the simulator's car (vat/simulate/__init__.py), metres
+
+
+def _inside(points, corners, grow=0.2):
+    C = np.asarray(corners, float)
+    axes = np.stack([C[1] - C[0], C[3] - C[0], C[4] - C[0]])
+    size = np.linalg.norm(axes, axis=1)
+    q = (points - C[0]) @ (axes / size[:, None]).T
+    return np.all((q >= -grow) & (q <= size + grow), axis=1)
+
+
+def score_truth(ws: Path) -> dict:
+    import pycolmap
+    import yaml
+    truth = json.loads((ws / "truth" / "containers.json").read_text())["containers"]
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    X = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    out = {}
+    if len(X):
+        D = np.stack([distance_to_box_surface(X, c["corners"]) for c in truth], axis=1)
+        dmin = D.min(axis=1)
+        out["all_points"] = {"n": int(len(X)), "median_m": float(np.median(dmin)),
+                             "p90_m": float(np.percentile(dmin, 90)),
+                             "within_5cm": float(np.mean(dmin < 0.05)), "within_25cm": float(np.mean(dmin < 0.25))}
+    by_index = {c["index"]: c for c in truth}
+    per_track, per_container = {}, defaultdict(int)
+    all_track_points = {}
+    for f in sorted((ws / "clouds").glob("c*_*.ply")):
+        cam, tid = f.stem.split("_")
+        cl = read_cloud_ply(f)
+        all_track_points[f.stem] = cl
+        c = by_index.get(int(tid))
+        if c is None or not len(cl["xyz"]):
+            per_track[f.stem] = {"n": int(len(cl["xyz"])), "container": None}
+            continue
+        d = distance_to_box_surface(cl["xyz"], c["corners"])
+        per_track[f.stem] = {"n": int(len(d)), "container": c["id"], "median_m": float(np.median(d)),
+                             "within_10cm": float(np.mean(d < 0.10)), "beyond_50cm": float(np.mean(d > 0.5))}
+        per_container[c["id"]] += len(d)
+    out["per_track"] = per_track
+    out["points_per_container"] = {c["id"]: int(per_container.get(c["id"], 0)) for c in truth}
+    scene_p = ws / "truth" / "scene.yaml"
+    cars = []
+    if scene_p.is_file():
+        doc = yaml.safe_load(scene_p.read_text())
+        for o in doc.get("occluders") or []:
+            if o.get("type") != "car":
+                continue
+            corners = box_corners([o["center"][0], o["center"][1], 0.0], CAR_SIZE, np.radians(o.get("yaw_deg", 0.0)))
+            rec_in = {}
+            for name, cl in all_track_points.items():
+                n = int(_inside(cl["xyz"], corners).sum()) if len(cl["xyz"]) else 0
+                if n:
+                    c = by_index.get(int(name.split("_")[1]))
+                    rec_in[name] = {"points_in_car": n, "container": c["id"] if c else None}
+            cars.append({"center": o["center"], "assigned": rec_in,
+                         "points_in_car_total": int(_inside(X, corners).sum()) if len(X) else 0})
+    out["cars"] = cars
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("workspace", nargs="?")
+    ap.add_argument("--tracks", help="tracks folder (default WORKSPACE/tracks; truth/mot for ground truth)")
+    ap.add_argument("--strecha", nargs=2, metavar=("SCENE_DIR", "WORKSPACE"), help="import a Strecha set first")
+    ap.add_argument("--scale", type=float, default=1.0, help="Strecha image scale")
+    ap.add_argument("--min-angle", type=float, default=None, help="min triangulation angle, degrees")
+    ap.add_argument("--set", action="append", default=[], help="reconstruct option key=value (see DEFAULTS)")
+    ap.add_argument("--json", help="write the results here")
+    a = ap.parse_args(argv)
+    if a.strecha:
+        from vat.import_strecha import import_strecha
+        t = time.perf_counter()
+        import_strecha(a.strecha[0], a.strecha[1], scale=a.scale)
+        print(f"import: {time.perf_counter() - t:.1f} s")
+        ws = Path(a.strecha[1])
+    elif a.workspace:
+        ws = Path(a.workspace)
+    else:
+        ap.error("give WORKSPACE or --strecha SCENE_DIR WORKSPACE")
+    cfg = ReconstructConfig()
+    if a.min_angle is not None:
+        cfg.min_tri_angle_deg = a.min_angle
+    opts = {}
+    for s in a.set:
+        k, v = s.split("=", 1)
+        if k not in DEFAULTS:
+            ap.error(f"unknown option {k} (known: {', '.join(DEFAULTS)})")
+        import yaml
+        opts[k] = yaml.safe_load(v)
+    tracks = a.tracks
+    t = time.perf_counter()
+    s = reconstruct(ws, cfg, tracks_dir=tracks, **opts)
+    wall = time.perf_counter() - t
+    res = {k: s[k] for k in ("num_images", "num_tracks", "num_features", "num_matches", "num_points3D",
+                             "mean_reprojection_error", "mean_track_length", "timings")}
+    n_img_feat = s["num_images"]
+    res["images_per_s_total"] = n_img_feat / wall
+    res["images_per_s_features"] = n_img_feat / max(s["timings"]["features"], 1e-9)
+    print("\n== reconstruct")
+    for k, v in res.items():
+        print(f"  {k}: {v}")
+    if (ws / "truth" / "containers.json").is_file():
+        res["truth"] = score_truth(ws)
+        tr = res["truth"]
+        print("== truth")
+        if "all_points" in tr:
+            print("  all points:", tr["all_points"])
+        print("  points per container:", tr["points_per_container"])
+        for k, v in tr["per_track"].items():
+            print(f"  {k}: {v}")
+        for car in tr["cars"]:
+            print(f"  car at {car['center']}: {car['points_in_car_total']} points inside; assigned: {car['assigned']}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The inventory: what the yard operator gets.
+
+in:  ``WORKSPACE/models.json`` (from :mod:`vat.model`), ``clouds/``, the survey.
+out: ``inventory.json``, ``inventory.csv``, ``inventory.geojson`` (footprints as polygons
+     in the ``vision`` frame, metres; GeoJSON readers show them as planar coordinates),
+     and ``export/``: ``containers.ply`` (the points, coloured per container), ``models.ply``
+     (the models as one triangle mesh), ``trajectory.ply`` (the robot's path as a line set).
+     All open in MeshLab, CloudCompare and Open3D.
+
+Per container: its id, AprilTag ID and/or ISO 6346 code, centre (x, y, z), size class,
+heading (degrees, counter-clockwise from the vision x axis, modulo 180), footprint polygon,
+number of points, the tracks and cameras that saw it, first and last frame, uncertainty (m).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import VatError
+from .io import atomic_path, write_json, write_text
+
+CSV_FIELDS = ["id", "tag_id", "iso_code", "x", "y", "z", "size_class", "heading_deg", "n_points", "cameras",
+              "tracks", "first_frame", "last_frame", "uncertainty_m"]
+
+_PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180],
+                     [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212], [0, 128, 128],
+                     [220, 190, 255], [170, 110, 40], [128, 0, 0], [170, 255, 195], [128, 128, 0]], np.uint8)
+
+
+def container_colour(i: int) -> np.ndarray:
+    return _PALETTE[i % len(_PALETTE)]
+
+
+def load_models(workspace) -> dict:
+    p = Path(workspace) / "models.json"
+    if not p.is_file():
+        raise VatError(p, "not found: run `vat model` first")
+    return json.loads(p.read_text())
+
+
+def write_inventory(workspace, log=print) -> list[dict]:
+    """``models.json`` -> the inventory files and the 3D exports."""
+    ws = Path(workspace)
+    doc = load_models(ws)
+    items = []
+    for m in doc["containers"]:
+        items.append({k: m.get(k) for k in ("id", "tag_id", "iso_code", "center", "size_class", "heading_deg",
+                                            "footprint", "size", "radius", "n_points", "tracks", "cameras",
+                                            "first_frame", "last_frame", "uncertainty_m")})
+    inv = {"frame": "vision", "units": "m", "model_kind": doc.get("kind"), "count": len(items), "containers": items}
+    write_json(ws / "inventory.json", inv)
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(CSV_FIELDS)
+    for it in items:
+        x, y, z = it["center"]
+        w.writerow([it["id"], "" if it["tag_id"] is None else it["tag_id"], it["iso_code"] or "", x, y, z,
+                    it["size_class"] or "", "" if it["heading_deg"] is None else it["heading_deg"], it["n_points"],
+                    " ".join(it["cameras"] or []), " ".join(it["tracks"] or []), it["first_frame"], it["last_frame"],
+                    "" if it["uncertainty_m"] is None else it["uncertainty_m"]])
+    write_text(ws / "inventory.csv", buf.getvalue())
+
+    features = []
+    for it in items:
+        geom = None
+        if it["footprint"]:
+            ring = [list(map(float, p)) for p in it["footprint"]]
+            geom = {"type": "Polygon", "coordinates": [ring + [ring[0]]]}
+        else:
+            geom = {"type": "Point", "coordinates": [float(it["center"][0]), float(it["center"][1])]}
+        props = {k: it[k] for k in ("id", "tag_id", "iso_code", "size_class", "heading_deg", "n_points",
+                                    "uncertainty_m")}
+        features.append({"type": "Feature", "geometry": geom, "properties": props})
+    write_json(ws / "inventory.geojson", {"type": "FeatureCollection", "features": features,
+                                          "properties": {"frame": "vision", "units": "m"}})
+    export_scene(ws, doc["containers"])
+    log(f"inventory: {len(items)} containers -> {ws / 'inventory.json'}, inventory.csv, inventory.geojson, export/")
+    return items
+
+
+def model_mesh(m: dict):
+    """An Open3D triangle mesh of one model (a box, or the thesis' sphere)."""
+    import open3d as o3d
+    if m.get("footprint") and m.get("size"):
+        L, W, H = m["size"]
+        mesh = o3d.geometry.TriangleMesh.create_box(L, W, H)
+        mesh.translate([-L / 2, -W / 2, -H / 2])
+        yaw = np.radians(m["heading_deg"] or 0.0)
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        mesh.rotate(R, center=[0, 0, 0])
+        mesh.translate(m["center"])
+        return mesh
+    mesh = o3d.geometry.TriangleMesh.create_sphere(radius=float(m.get("radius") or 1.0), resolution=12)
+    mesh.translate(m["center"])
+    return mesh
+
+
+def scene_geometry(workspace, models: list[dict]):
+    """Open3D geometries of the scene: coloured points, model meshes, the trajectory."""
+    import open3d as o3d
+    from .reconstruct import read_cloud_ply
+    from .survey import load_survey
+    ws = Path(workspace)
+    index = json.loads((ws / "clouds" / "index.json").read_text())["tracks"] if (ws / "clouds" / "index.json").is_file() else {}
+    pts, cols = [], []
+    meshes = o3d.geometry.TriangleMesh()
+    for i, m in enumerate(models):
+        col = container_colour(i)
+        for name in m.get("tracks") or []:
+            meta = index.get(name)
+            if meta:
+                xyz = read_cloud_ply(ws / "clouds" / meta["file"])["xyz"]
+                pts.append(xyz)
+                cols.append(np.tile(col, (len(xyz), 1)))
+        mesh = model_mesh(m)
+        mesh.paint_uniform_color(col / 255.0)
+        meshes += mesh
+    cloud = o3d.geometry.PointCloud()
+    if pts:
+        cloud.points = o3d.utility.Vector3dVector(np.concatenate(pts))
+        cloud.colors = o3d.utility.Vector3dVector(np.concatenate(cols) / 255.0)
+    survey = load_survey(ws, check_images=False)
+    path = np.array([f.T_vision_body[:3, 3] for f in survey.frames])
+    traj = o3d.geometry.LineSet(o3d.utility.Vector3dVector(path),
+                                o3d.utility.Vector2iVector(np.c_[np.arange(len(path) - 1), np.arange(1, len(path))]))
+    traj.paint_uniform_color([1.0, 0.5, 0.0])
+    return cloud, meshes, traj
+
+
+def export_scene(workspace, models: list[dict]) -> None:
+    import open3d as o3d
+    ws = Path(workspace)
+    cloud, meshes, traj = scene_geometry(ws, models)
+    (ws / "export").mkdir(exist_ok=True)
+    for name, writer, geom in (("containers.ply", o3d.io.write_point_cloud, cloud),
+                               ("models.ply", o3d.io.write_triangle_mesh, meshes),
+                               ("trajectory.ply", o3d.io.write_line_set, traj)):
+        if name == "containers.ply" and not cloud.has_points():
+            continue  # models without clouds (made elsewhere): no points to colour
+        with atomic_path(ws / "export" / name) as tmp:
+            if not writer(str(tmp), geom):
+                raise VatError(ws / "export" / name, "Open3D could not write it")

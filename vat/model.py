@@ -1,0 +1,560 @@
+"""Container models from the per-track point clouds: cleaning, fitting, merging.
+
+in:  ``WORKSPACE/clouds/`` (one PLY per track, from ``reconstruct``), ``WORKSPACE/tracks/``
+     (the 2D boxes), the survey (poses), and ``WORKSPACE/tags.json`` / ``codes.json``
+     where the identify stage wrote them.
+out: ``WORKSPACE/models.json`` (one model per container, with the tracks that made it),
+     consumed by :mod:`vat.inventory`.
+
+Two model kinds (``ModelConfig.kind``):
+
+* ``cuboid`` (default): a yaw-oriented box with the ISO 668 size classes as priors
+  (20 ft, 40 ft, standard or high cube).  The yaw comes from the directions along which
+  the points line up in walls; the size class and position minimise how far the points lie
+  from the box's surface *and* how far the box, projected through the exact rig and poses,
+  is from the track's 2D boxes in every frame it was seen.  The second term is what pins a
+  box whose far side was never seen.
+* ``sphere``: the thesis' RANSAC sphere (1.0 m <= r <= 1.8 m, >= 20 inliers), merged
+  greedily while the overlap P = V_intersection / min(V1, V2) exceeds 0.20 (eqs. 3.6-3.11).
+
+Merging cuboids: two track models are one container when their tracks share 3D points
+(the same feature seen by both), or when their footprints overlap strongly; never when
+they carry different identities (tag ID or ISO 6346 code).  Neighbours in a tight row do
+not overlap, so they stay apart.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import ModelConfig
+from .errors import VatError
+from .geometry import FisheyeCamera, box_corners, footprint, invert_T, transform_points
+from .io import write_json
+
+SIZE_CLASSES = {  # (length, width, height) m, ISO 668
+    "20ft": (6.058, 2.438, 2.591),
+    "40ft": (12.192, 2.438, 2.591),
+    "20ft_hc": (6.058, 2.438, 2.896),
+    "40ft_hc": (12.192, 2.438, 2.896),
+}
+SPOT_BODY_HEIGHT = 0.52  # m: Spot's body frame above the ground while walking
+
+
+@dataclass
+class Observation:
+    """One 2D track box with the camera that saw it."""
+    camera: FisheyeCamera
+    cam_from_world: np.ndarray
+    box: np.ndarray  # x1, y1, x2, y2 (raw image pixels)
+    centre: np.ndarray  # camera centre in vision
+
+
+@dataclass
+class TrackCloud:
+    name: str  # "c1:3"
+    xyz: np.ndarray
+    point_ids: np.ndarray
+    observations: list = field(default_factory=list)
+    tag_id: int | None = None
+    iso_code: str | None = None
+    frames: list = field(default_factory=list)
+
+
+# ------------------------------------------------------------------- point cleaning
+
+
+def clean_points(xyz: np.ndarray, ground_z: float, max_height: float = 3.3) -> np.ndarray:
+    """Drop ground points, points above any container, and statistical outliers (Open3D)."""
+    import open3d as o3d
+    keep = (xyz[:, 2] > ground_z + 0.12) & (xyz[:, 2] < ground_z + max_height)
+    xyz = xyz[keep]
+    if len(xyz) >= 30:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+        _, idx = pc.remove_statistical_outlier(nb_neighbors=16, std_ratio=2.5)
+        xyz = xyz[np.asarray(idx, dtype=int)]
+    return xyz
+
+
+def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> list[np.ndarray]:
+    """DBSCAN clusters (Open3D) of a cloud that may hold more than one object, largest first."""
+    import open3d as o3d
+    if len(xyz) < min_points:
+        return [xyz] if len(xyz) else []
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    labels = np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points))
+    out = [xyz[labels == k] for k in range(labels.max() + 1)]
+    return sorted(out, key=len, reverse=True)
+
+
+# ------------------------------------------------------------------- cuboid fitting
+
+
+def estimate_yaw(xy: np.ndarray, bin_m: float = 0.05) -> float:
+    """The yaw (radians, modulo 90 degrees) that lines the points up into walls: the angle
+    whose rotated coordinates have the most concentrated histograms."""
+    best, best_s = 0.0, -1.0
+    for deg in np.arange(0.0, 90.0, 0.5):
+        a = np.radians(deg)
+        c, s = np.cos(a), np.sin(a)
+        u = c * xy[:, 0] + s * xy[:, 1]
+        v = -s * xy[:, 0] + c * xy[:, 1]
+        score = 0.0
+        for w in (u, v):
+            h = np.bincount(((w - w.min()) / bin_m).astype(int))
+            score += float((h.astype(float) ** 2).sum())
+        if score > best_s:
+            best, best_s = a, score
+    # refine around the best half degree
+    for deg in np.arange(np.degrees(best) - 0.5, np.degrees(best) + 0.5, 0.1):
+        a = np.radians(deg)
+        c, s = np.cos(a), np.sin(a)
+        u = c * xy[:, 0] + s * xy[:, 1]
+        v = -s * xy[:, 0] + c * xy[:, 1]
+        score = sum(float((np.bincount(((w - w.min()) / bin_m).astype(int)).astype(float) ** 2).sum()) for w in (u, v))
+        if score > best_s:
+            best, best_s = a, score
+    return float(best)
+
+
+def _surface_distance(xyz, centre_xy, yaw, L, W, H, ground_z):
+    """Distance of points to the surface of the box (walls and roof), m."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = xyz[:, :2] - centre_xy
+    u = c * d[:, 0] + s * d[:, 1]
+    v = -s * d[:, 0] + c * d[:, 1]
+    z = xyz[:, 2] - ground_z
+    du, dv = np.abs(u) - L / 2, np.abs(v) - W / 2
+    outside = np.hypot(np.maximum(du, 0), np.maximum(dv, 0))
+    inside_wall = np.minimum(np.maximum(du, dv), 0)  # negative inside the footprint
+    wall = np.where((du > 0) | (dv > 0), outside, -inside_wall)
+    roof = np.abs(z - H)
+    in_fp = (du <= 0) & (dv <= 0)
+    dist = np.where(in_fp, np.minimum(wall, roof), wall)
+    above = np.maximum(z - H, 0)
+    return np.sqrt(dist ** 2 + np.where(in_fp, 0, above ** 2))
+
+
+def _edge_weights(n=7):
+    """(12 n, 8) weights turning a box's 8 corners into n points along each of its 12 edges."""
+    edges = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+    s = np.linspace(0, 1, n)
+    W = np.zeros((12 * n, 8))
+    for k, (a, b) in enumerate(edges):
+        W[k * n:(k + 1) * n, a] = 1 - s
+        W[k * n:(k + 1) * n, b] = s
+    return W
+
+
+_EDGE_WEIGHTS = _edge_weights()
+
+
+def _projected_box(ob: Observation, corners):
+    """Bounding box (x1, y1, x2, y2) of the box's image, clipped to the image; None if unseen."""
+    Pc = transform_points(ob.cam_from_world, _EDGE_WEIGHTS @ corners)
+    uv, valid = ob.camera.project(Pc)
+    if not valid.all():
+        return None
+    x1, y1 = np.clip(uv.min(axis=0), 0, [ob.camera.width, ob.camera.height])
+    x2, y2 = np.clip(uv.max(axis=0), 0, [ob.camera.width, ob.camera.height])
+    if x2 - x1 < 1 or y2 - y1 < 1:
+        return None
+    return np.array([x1, y1, x2, y2])
+
+
+def _iou(a, b):
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    return inter / max((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter, 1e-9)
+
+
+def _box_cost(ob_list, centre_xy, yaw, size, ground_z):
+    """Mean 1 - IoU between the projected model and the track boxes it should explain.
+    A track box smaller than the projection (occlusion) costs less than one larger than it."""
+    if not ob_list:
+        return 0.0
+    L, W, H = size
+    corners = box_corners([centre_xy[0], centre_xy[1], ground_z], (L, W, H), yaw)
+    costs = []
+    for ob in ob_list:
+        pb = _projected_box(ob, corners)
+        if pb is None:
+            costs.append(1.0)
+            continue
+        costs.append(1.0 - _iou(pb, ob.box))
+    return float(np.mean(costs))
+
+
+@dataclass
+class Cuboid:
+    centre: np.ndarray  # (x, y, z) centre of the box, vision frame
+    yaw: float  # radians, direction of the long axis
+    size_class: str
+    size: tuple
+    ground_z: float
+    cost: float
+    residual_m: float
+    uncertainty_m: float
+    n_points: int
+
+    def footprint(self) -> np.ndarray:
+        return footprint(self.centre[:2], self.size[0], self.size[1], self.yaw)
+
+    def corners(self) -> np.ndarray:
+        return box_corners([self.centre[0], self.centre[1], self.ground_z], self.size, self.yaw)
+
+    def contains_xy(self, xy, margin=0.0) -> np.ndarray:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        d = np.atleast_2d(xy) - self.centre[:2]
+        u = c * d[:, 0] + s * d[:, 1]
+        v = -s * d[:, 0] + c * d[:, 1]
+        return (np.abs(u) <= self.size[0] / 2 + margin) & (np.abs(v) <= self.size[1] / 2 + margin)
+
+
+def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0) -> Cuboid | None:
+    """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
+
+    Candidates (size class x the two axis assignments x face positions) are ranked by the
+    points' distance to the surface alone; the best few of each size class are then scored
+    with the 2D-box term too, and the winner is refined on a coarse-to-fine grid."""
+    if len(xyz) < 6:
+        return None
+    yaw0 = estimate_yaw(xyz[:, :2])
+    # A box per frame is plenty, and each costs a projection.
+    obs = observations[:: max(1, len(observations) // 12)]
+
+    def point_cost(centre, yaw, size):
+        d = _surface_distance(xyz, centre, yaw, *size, ground_z)
+        return float(np.mean(np.minimum(d, 0.5))) / 0.1
+
+    def total(centre, yaw, size):
+        return point_cost(centre, yaw, size) + box_weight * _box_cost(obs, centre, yaw, size, ground_z)
+
+    shortlist = []
+    for size_class, size in SIZE_CLASSES.items():
+        L, W, H = size
+        ranked = []
+        for yaw in (yaw0, yaw0 + np.pi / 2):
+            c, s = np.cos(yaw), np.sin(yaw)
+            u = c * xyz[:, 0] + s * xyz[:, 1]
+            v = -s * xyz[:, 0] + c * xyz[:, 1]
+            for cu in _axis_candidates(u, L):
+                for cv in _axis_candidates(v, W):
+                    centre = np.array([c * cu - s * cv, s * cu + c * cv])
+                    ranked.append((point_cost(centre, yaw, size), centre, yaw))
+        ranked.sort(key=lambda t: t[0])
+        shortlist += [(total(ctr, yaw, size), ctr, yaw, size_class) for _, ctr, yaw in ranked[:4]]
+    _, centre, yaw, size_class = min(shortlist, key=lambda t: t[0])
+    size = SIZE_CLASSES[size_class]
+    c, s = np.cos(yaw), np.sin(yaw)
+    k_best, ctr_best = total(centre, yaw, size), centre
+    costs = [(k_best, ctr_best)]
+    for step in (0.1, 0.03):
+        base = ctr_best
+        for du in np.arange(-3, 4) * step:
+            for dv in np.arange(-3, 4) * step:
+                ctr = base + np.array([c * du - s * dv, s * du + c * dv])
+                k = total(ctr, yaw, size)
+                costs.append((k, ctr))
+                if k < k_best:
+                    k_best, ctr_best = k, ctr
+    near = np.array([ctr for k, ctr in costs if k <= k_best * 1.05 + 1e-6])
+    unc = float(np.max(np.linalg.norm(near - ctr_best, axis=1))) + 0.03
+    L, W, H = size
+    d = _surface_distance(xyz, ctr_best, yaw, L, W, H, ground_z)
+    yaw = float((yaw + np.pi) % (2 * np.pi) - np.pi)
+    return Cuboid(np.array([ctr_best[0], ctr_best[1], ground_z + H / 2]), yaw, size_class, size, ground_z, k_best,
+                  float(np.median(d)), unc, len(xyz))
+
+
+def _axis_candidates(w: np.ndarray, extent: float) -> list[float]:
+    """Box centres along one axis: faces on the densest planes of points, or the box
+    spanning the points' extent from either end."""
+    lo, hi = np.percentile(w, 2), np.percentile(w, 98)
+    cands = [lo + extent / 2, hi - extent / 2, (lo + hi) / 2]
+    h, edges = np.histogram(w, bins=max(4, int((w.max() - w.min()) / 0.05) + 1))
+    for i in np.argsort(h)[::-1][:3]:
+        if h[i] >= max(4, 0.08 * len(w)):
+            p = 0.5 * (edges[i] + edges[i + 1])
+            cands += [p - extent / 2, p + extent / 2]
+    return cands
+
+
+# ------------------------------------------------------------------- sphere (thesis)
+
+
+@dataclass
+class Sphere:
+    centre: np.ndarray
+    radius: float
+    inliers: int
+
+
+def fit_sphere_ransac(xyz, r_min=1.0, r_max=1.8, min_inliers=20, threshold=0.10, iterations=400, seed=0):
+    """The thesis' RANSAC sphere: 4-point hypotheses, radius constrained, most inliers wins,
+    then a least-squares refit on the inliers."""
+    rng = np.random.default_rng(seed)
+    n = len(xyz)
+    if n < max(4, min_inliers):
+        return None
+    best = None
+    for _ in range(iterations):
+        sample = xyz[rng.choice(n, 4, replace=False)]
+        sol = _sphere_from_points(sample)
+        if sol is None:
+            continue
+        c, r = sol
+        if not (r_min <= r <= r_max):
+            continue
+        inl = np.abs(np.linalg.norm(xyz - c, axis=1) - r) < threshold
+        if best is None or inl.sum() > best[2].sum():
+            best = (c, r, inl)
+    if best is None or best[2].sum() < min_inliers:
+        return None
+    sol = _sphere_from_points(xyz[best[2]])
+    c, r = sol if sol is not None and r_min <= sol[1] <= r_max else best[:2]
+    return Sphere(np.asarray(c), float(r), int(best[2].sum()))
+
+
+def _sphere_from_points(P):
+    """Least-squares sphere |x - c|^2 = r^2 through points (algebraic fit)."""
+    A = np.c_[2 * P, np.ones(len(P))]
+    b = (P ** 2).sum(axis=1)
+    try:
+        sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    except np.linalg.LinAlgError:
+        return None
+    c = sol[:3]
+    r2 = sol[3] + c @ c
+    if not np.isfinite(r2) or r2 <= 0:
+        return None
+    return c, float(np.sqrt(r2))
+
+
+def sphere_overlap(a: Sphere, b: Sphere) -> float:
+    """P = V_intersection / min(V1, V2) (thesis eq. 3.6): the two spherical caps of the lens."""
+    d = float(np.linalg.norm(a.centre - b.centre))
+    r1, r2 = a.radius, b.radius
+    vmin = 4 / 3 * math.pi * min(r1, r2) ** 3
+    if d >= r1 + r2:
+        return 0.0
+    if d <= abs(r1 - r2):
+        return 1.0
+    # lens volume = sum of two caps
+    v = math.pi * (r1 + r2 - d) ** 2 * (d * d + 2 * d * r2 - 3 * r2 * r2 + 2 * d * r1 + 6 * r1 * r2 - 3 * r1 * r1) / (12 * d)
+    return v / vmin
+
+
+def merge_spheres(clouds: list[np.ndarray], cfg: ModelConfig) -> list[tuple[Sphere, list[int]]]:
+    """The thesis' greedy merge: repeatedly merge the pair with the largest overlap P while
+    P > cfg.merge_overlap, refitting by RANSAC on the union of their points."""
+    models = []
+    for i, xyz in enumerate(clouds):
+        s = fit_sphere_ransac(xyz, cfg.sphere_r_min, cfg.sphere_r_max, cfg.sphere_min_inliers)
+        if s is not None:
+            models.append((s, [i], xyz))
+    while len(models) > 1:
+        best, pair = 0.0, None
+        for i in range(len(models)):
+            for j in range(i + 1, len(models)):
+                p = sphere_overlap(models[i][0], models[j][0])
+                if p > best:
+                    best, pair = p, (i, j)
+        if pair is None or best <= cfg.merge_overlap:
+            break
+        i, j = pair
+        xyz = np.concatenate([models[i][2], models[j][2]])
+        s = fit_sphere_ransac(xyz, cfg.sphere_r_min, cfg.sphere_r_max, cfg.sphere_min_inliers)
+        merged = (s or models[i][0], models[i][1] + models[j][1], xyz)
+        models = [m for k, m in enumerate(models) if k not in pair] + [merged]
+    return [(s, idx) for s, idx, _ in models]
+
+
+# ------------------------------------------------------------------- merging cuboids
+
+
+def _footprint_iou(a: Cuboid, b: Cuboid) -> float:
+    """IoU of two footprints by sampling (exact enough for a merge decision)."""
+    lo = np.minimum(a.footprint().min(axis=0), b.footprint().min(axis=0))
+    hi = np.maximum(a.footprint().max(axis=0), b.footprint().max(axis=0))
+    g = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.1), np.arange(lo[1], hi[1], 0.1)), -1).reshape(-1, 2)
+    ia, ib = a.contains_xy(g), b.contains_xy(g)
+    union = (ia | ib).sum()
+    return float((ia & ib).sum() / union) if union else 0.0
+
+
+def _identity_conflict(ta, tb) -> bool:
+    return any(x is not None and y is not None and x != y for x, y in zip(ta, tb))
+
+
+def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], min_shared: int = 5,
+                 overlap: float = 0.35) -> list[list[int]]:
+    """Union-find over tracks: shared 3D points or overlapping footprints join two tracks,
+    unless their identities (tag ID, ISO code) differ."""
+    n = len(tracks)
+    parent = list(range(n))
+    ident = [[t.tag_id, t.iso_code] for t in tracks]
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    def union(a, b):
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            return
+        # identities of the whole groups must agree
+        if _identity_conflict(ident[ra], ident[rb]):
+            return
+        parent[rb] = ra
+        ident[ra] = [x if x is not None else y for x, y in zip(ident[ra], ident[rb])]
+
+    ids = [set(t.point_ids.tolist()) for t in tracks]
+    pairs = []
+    for i in range(n):
+        for j in range(i + 1, n):
+            shared = len(ids[i] & ids[j])
+            score = 0.0
+            if shared >= min_shared and shared >= 0.1 * min(len(ids[i]), len(ids[j])):
+                score = 1.0 + shared / min(len(ids[i]), len(ids[j]))
+            elif fits[i] is not None and fits[j] is not None:
+                iou = _footprint_iou(fits[i], fits[j])
+                if iou > overlap:
+                    score = iou
+            if score > 0:
+                pairs.append((score, i, j))
+    for _, i, j in sorted(pairs, reverse=True):
+        union(i, j)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    return list(groups.values())
+
+
+# ------------------------------------------------------------------- the stage
+
+
+def _ground_z(survey) -> float:
+    z = np.median([f.T_vision_body[2, 3] for f in survey.frames])
+    return float(z - SPOT_BODY_HEIGHT)
+
+
+def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
+    """Track clouds from ``clouds/`` with their observations from the tracks and survey."""
+    from .mot import read_mot
+    from .reconstruct import read_cloud_ply
+    ws = Path(workspace)
+    index_path = ws / "clouds" / "index.json"
+    if not index_path.is_file():
+        raise VatError(index_path, "not found: run `vat reconstruct` first")
+    index = json.loads(index_path.read_text())["tracks"]
+    tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"
+    rows = {}
+    for cam in survey.cameras:
+        p = tdir / f"{cam}.txt"
+        if p.is_file():
+            rows[cam] = read_mot(p)
+    frames = {f.index: f for f in survey.frames}
+    out = []
+    for name, meta in sorted(index.items()):
+        cl = read_cloud_ply(ws / "clouds" / meta["file"])
+        cam, tid = meta["camera"], int(meta["track_id"])
+        obs, fr = [], []
+        r = rows.get(cam)
+        if r is not None:
+            for row in r[r[:, 1] == tid]:
+                f = frames.get(int(row[0]) - 1)
+                if f is None or cam not in f.images:
+                    continue
+                cfw = survey.cam_from_world(f, cam)
+                obs.append(Observation(survey.cameras[cam].camera, cfw,
+                                       np.array([row[2], row[3], row[2] + row[4], row[3] + row[5]]),
+                                       invert_T(cfw)[:3, 3]))
+                fr.append(f.index)
+        out.append(TrackCloud(name, cl["xyz"], cl["point3D_id"], obs, frames=fr))
+    return out
+
+
+def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
+    """Per-track tag IDs and ISO codes from the identify stage's ``tags.json``/``codes.json``."""
+    ws = Path(workspace)
+    by_name = {t.name: t for t in tracks}
+    for fname, key, attr in (("tags.json", "tag_id", "tag_id"), ("codes.json", "code", "iso_code")):
+        p = ws / fname
+        if not p.is_file():
+            continue
+        doc = json.loads(p.read_text())
+        for tr in doc.get("tracks", []):
+            t = by_name.get(tr.get("track"))
+            if t is not None and tr.get(key) is not None:
+                setattr(t, attr, tr[key])
+
+
+def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
+    """Models (dicts, the inventory's rows before formatting) from the track clouds."""
+    cleaned = [clean_points(t.xyz, ground_z) for t in tracks]
+    if cfg.kind == "sphere":
+        clouds = [split_objects(x)[0] if len(x) else x for x in cleaned]
+        out = []
+        for s, idx in merge_spheres(clouds, cfg):
+            out.append(_model_dict([tracks[i] for i in idx], s.centre, None, None, None, s.inliers, radius=s.radius))
+        return out
+    if cfg.kind != "cuboid":
+        raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
+    fits = []
+    for t, xyz in zip(tracks, cleaned):
+        parts = split_objects(xyz)
+        fits.append(fit_cuboid(parts[0], t.observations, ground_z) if parts else None)
+    groups = group_tracks(tracks, fits)
+    models = []
+    for g in groups:
+        xyz = np.concatenate([cleaned[i] for i in g])
+        parts = split_objects(xyz)
+        if not parts or len(parts[0]) < 6:
+            continue
+        obs = [o for i in g for o in tracks[i].observations]
+        fit = fit_cuboid(parts[0], obs, ground_z)
+        if fit is None:
+            continue
+        models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
+    log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
+    return models
+
+
+def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:
+    tag = next((t.tag_id for t in tracks if t.tag_id is not None), None)
+    code = next((t.iso_code for t in tracks if t.iso_code is not None), None)
+    frames = sorted({f for t in tracks for f in t.frames})
+    d = {"center": [round(float(v), 4) for v in centre], "tag_id": tag, "iso_code": code,
+         "size_class": size_class, "heading_deg": None if yaw is None else round(float(np.degrees(yaw)), 3),
+         "footprint": None, "n_points": int(n_points), "tracks": sorted(t.name for t in tracks),
+         "cameras": sorted({t.name.split(":")[0] for t in tracks}),
+         "first_frame": frames[0] if frames else None, "last_frame": frames[-1] if frames else None,
+         "uncertainty_m": None, "radius": None if radius is None else round(float(radius), 4)}
+    if fit is not None:
+        d["footprint"] = fit.footprint().round(4).tolist()
+        d["size"] = [float(v) for v in fit.size]
+        d["uncertainty_m"] = round(max(fit.uncertainty_m, fit.residual_m), 3)
+    return d
+
+
+def model_workspace(workspace, cfg: ModelConfig | None = None, log=print, tracks_dir=None) -> list[dict]:
+    """The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``."""
+    from .survey import load_survey
+    cfg = cfg or ModelConfig()
+    ws = Path(workspace)
+    survey = load_survey(ws, check_images=False)
+    tracks = load_track_clouds(ws, survey, tracks_dir)
+    attach_identities(ws, tracks)
+    models = build_models(tracks, _ground_z(survey), cfg, log=log)
+    for i, m in enumerate(models):
+        m["id"] = f"V{i + 1:03d}"
+    write_json(ws / "models.json", {"kind": cfg.kind, "containers": models})
+    return models
