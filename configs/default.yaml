@@ -27,6 +27,8 @@ model:
   sphere_r_max: 1.8
   sphere_min_inliers: 20
   merge_overlap: 0.2
+  cuboid_min_points: 20
+  cuboid_max_residual: 0.15
 evaluate:
   match_gate_m: 1.5
   tag_tolerance_m: 0.5

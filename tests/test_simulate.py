@@ -167,6 +167,13 @@ def test_scene_errors_are_clear(tmp_path):
     bad["containers"][0]["size"] = "30ft"
     with pytest.raises(VatError, match="'size'"):
         parse_scene(bad, "bad.yaml")
+    bad["containers"][0]["size"] = "20ft"
+    bad["containers"].append({"id": "B", "center": [3, 2.5], "size": "20ft"})
+    with pytest.raises(VatError, match="containers A and B overlap"):
+        parse_scene(bad, "bad.yaml")
+    bad["containers"][1]["center"] = [1, -0.5]
+    with pytest.raises(VatError, match="route's segment 1 runs through container B"):
+        parse_scene(bad, "bad.yaml")
     with pytest.raises(VatError, match="scene file not found"):
         load_scene(tmp_path / "nope.yaml")
 

@@ -66,6 +66,45 @@ def cmd_track(args):
     fn(args.workspace, _cfg(args).track, log=_log)
 
 
+def cmd_reconstruct(args):
+    from .reconstruct import reconstruct
+    reconstruct(args.workspace, _cfg(args).reconstruct, tracks_dir=args.tracks, log=_log)
+
+
+def cmd_import(args):
+    if args.kind == "strecha":
+        from .import_strecha import import_strecha
+        import_strecha(args.source, args.workspace, scale=args.scale, log=_log)
+
+
+def cmd_model(args):
+    from .model import model_workspace
+    cfg = _cfg(args).model
+    if args.kind:
+        cfg.kind = args.kind
+    model_workspace(args.workspace, cfg, log=_log, tracks_dir=args.tracks)
+
+
+def cmd_inventory(args):
+    from .inventory import write_inventory
+    write_inventory(args.workspace, log=_log)
+
+
+def cmd_view(args):
+    from .view import view
+    view(args.workspace)
+
+
+def cmd_render(args):
+    from .view import render, topdown
+    ws = Path(args.workspace)
+    out = Path(args.out) if args.out else ws / "report" / "scene.png"
+    render(ws, out)
+    top = out.with_name(out.stem + "_topdown.png")
+    topdown(ws, top)
+    _log(f"render: wrote {out} and {top}")
+
+
 def cmd_evaluate(args):
     if args.mot_gt or args.mot_res:
         if not (args.mot_gt and args.mot_res):
@@ -130,6 +169,40 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="TRACKS.txt", help="output MOTChallenge tracks (with --mot-det)")
     s.add_argument("--preset", choices=["sort"], help="sort: the paper's max_age 1, min_hits 3, IoU 0.3")
     s.set_defaults(func=cmd_track)
+
+    s = sub.add_parser("reconstruct", parents=[common], help="stage 5: masked SIFT triangulated with the known poses (pycolmap)",
+                       description="Features inside the track boxes, matched with the known rig poses, triangulated "
+                                   "and bundle-adjusted in pycolmap: WORKSPACE/sparse (COLMAP model) and clouds/.")
+    s.add_argument("workspace")
+    s.add_argument("--tracks", metavar="DIR", help="per-camera MOTChallenge tracks (default WORKSPACE/tracks; "
+                                                   "truth/mot for the ground-truth tracks)")
+    s.set_defaults(func=cmd_reconstruct)
+
+    s = sub.add_parser("model", parents=[common], help="stage 6: clean the clouds, fit and merge container models")
+    s.add_argument("workspace")
+    s.add_argument("--kind", choices=["cuboid", "sphere"], help="cuboid (default) or the thesis' sphere")
+    s.add_argument("--tracks", metavar="DIR", help="the tracks the clouds came from (default WORKSPACE/tracks)")
+    s.set_defaults(func=cmd_model)
+
+    s = sub.add_parser("inventory", parents=[common], help="stage 7: inventory.json/.csv/.geojson and PLY exports")
+    s.add_argument("workspace")
+    s.set_defaults(func=cmd_inventory)
+
+    s = sub.add_parser("view", parents=[common], help="interactive 3D view (Open3D window)")
+    s.add_argument("workspace")
+    s.set_defaults(func=cmd_view)
+
+    s = sub.add_parser("render", parents=[common], help="draw the 3D scene and a top-down plot to PNG, offscreen")
+    s.add_argument("workspace")
+    s.add_argument("--out", metavar="PNG", help="default WORKSPACE/report/scene.png (+ _topdown.png)")
+    s.set_defaults(func=cmd_render)
+
+    s = sub.add_parser("import", parents=[common], help="make a workspace from another known-pose image set")
+    s.add_argument("kind", choices=["strecha"], help="strecha: Strecha et al. (fountain-P11, Herz-Jesus-P8)")
+    s.add_argument("source", help="the set's folder")
+    s.add_argument("workspace")
+    s.add_argument("--scale", type=float, default=1.0, help="image scale (1.0 keeps the originals)")
+    s.set_defaults(func=cmd_import)
 
     s = sub.add_parser("evaluate", parents=[common], help="score a workspace against its truth/ (thesis metrics)",
                        description="Inventory metrics (LA, LAGT, IDA, DM, errors) beside the thesis' table 4.3; "

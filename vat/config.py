@@ -73,6 +73,12 @@ class ModelConfig:
     sphere_min_inliers: int = 20
     merge_overlap: float = 0.20
     """Thesis: merge spheres while P = V_intersection / min(V1, V2) > 0.20."""
+    cuboid_min_points: int = 20
+    """Points a cuboid needs (the thesis' minimum of 20 inliers for a sphere); smaller
+    track clouds join the container whose footprint holds them."""
+    cuboid_max_residual: float = 0.15
+    """Median distance (m) of the points to the fitted box's surface above which the fit
+    is rejected as not a container."""
 
 
 @dataclass

@@ -42,6 +42,11 @@ def load_models(workspace) -> dict:
     return json.loads(p.read_text())
 
 
+def inventory_workspace(workspace, log=print) -> list[dict]:
+    """The inventory stage (``vat run``'s last step)."""
+    return write_inventory(workspace, log=log)
+
+
 def write_inventory(workspace, log=print) -> list[dict]:
     """``models.json`` -> the inventory files and the 3D exports."""
     ws = Path(workspace)

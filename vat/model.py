@@ -17,10 +17,10 @@ Two model kinds (``ModelConfig.kind``):
 * ``sphere``: the thesis' RANSAC sphere (1.0 m <= r <= 1.8 m, >= 20 inliers), merged
   greedily while the overlap P = V_intersection / min(V1, V2) exceeds 0.20 (eqs. 3.6-3.11).
 
-Merging cuboids: two track models are one container when their tracks share 3D points
-(the same feature seen by both), or when their footprints overlap strongly; never when
-they carry different identities (tag ID or ISO 6346 code).  Neighbours in a tight row do
-not overlap, so they stay apart.
+Merging cuboids: two track models are one container when their footprints overlap
+strongly; never when they carry different identities (tag ID or ISO 6346 code).
+Neighbours in a tight row do not overlap, so they stay apart.  (Shared 3D points are no
+evidence on their own: a keypoint inside two overlapping track boxes belongs to both.)
 """
 from __future__ import annotations
 
@@ -392,10 +392,16 @@ def _identity_conflict(ta, tb) -> bool:
     return any(x is not None and y is not None and x != y for x, y in zip(ta, tb))
 
 
-def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], min_shared: int = 5,
-                 overlap: float = 0.35) -> list[list[int]]:
-    """Union-find over tracks: shared 3D points or overlapping footprints join two tracks,
-    unless their identities (tag ID, ISO code) differ."""
+def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: list[np.ndarray] | None = None,
+                 overlap: float = 0.30, support: float = 0.5) -> list[list[int]]:
+    """Which tracks show the same container (union-find).
+
+    Two fitted tracks are one container when their footprints overlap (IoU > ``overlap``):
+    neighbours in a tight row do not overlap at all.  Shared 3D points alone are not
+    enough, because a keypoint inside two overlapping track boxes belongs to both tracks
+    whichever container it lies on.  A track too small to fit joins the container whose
+    footprint holds at least ``support`` of its points.  Tracks with different identities
+    (tag ID, ISO code) are never joined."""
     n = len(tracks)
     parent = list(range(n))
     ident = [[t.tag_id, t.iso_code] for t in tracks]
@@ -408,30 +414,31 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], min_shared
 
     def union(a, b):
         ra, rb = find(a), find(b)
-        if ra == rb:
-            return
-        # identities of the whole groups must agree
-        if _identity_conflict(ident[ra], ident[rb]):
+        if ra == rb or _identity_conflict(ident[ra], ident[rb]):
             return
         parent[rb] = ra
         ident[ra] = [x if x is not None else y for x, y in zip(ident[ra], ident[rb])]
 
-    ids = [set(t.point_ids.tolist()) for t in tracks]
+    fitted = [i for i in range(n) if fits[i] is not None]
     pairs = []
-    for i in range(n):
-        for j in range(i + 1, n):
-            shared = len(ids[i] & ids[j])
-            score = 0.0
-            if shared >= min_shared and shared >= 0.1 * min(len(ids[i]), len(ids[j])):
-                score = 1.0 + shared / min(len(ids[i]), len(ids[j]))
-            elif fits[i] is not None and fits[j] is not None:
-                iou = _footprint_iou(fits[i], fits[j])
-                if iou > overlap:
-                    score = iou
-            if score > 0:
-                pairs.append((score, i, j))
+    for a, i in enumerate(fitted):
+        for j in fitted[a + 1:]:
+            if np.linalg.norm(fits[i].centre[:2] - fits[j].centre[:2]) > 15:
+                continue
+            iou = _footprint_iou(fits[i], fits[j])
+            if iou > overlap:
+                pairs.append((iou, i, j))
     for _, i, j in sorted(pairs, reverse=True):
         union(i, j)
+    if clouds is not None:
+        for i in range(n):
+            if fits[i] is not None or not len(clouds[i]):
+                continue
+            share = [(float(fits[j].contains_xy(clouds[i][:, :2], margin=0.3).mean()), j) for j in fitted]
+            if share:
+                best, j = max(share)
+                if best >= support:
+                    union(j, i)
     groups: dict[int, list[int]] = {}
     for i in range(n):
         groups.setdefault(find(i), []).append(i)
@@ -501,27 +508,32 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
     cleaned = [clean_points(t.xyz, ground_z) for t in tracks]
     if cfg.kind == "sphere":
-        clouds = [split_objects(x)[0] if len(x) else x for x in cleaned]
+        clouds = []
+        for x in cleaned:
+            parts = split_objects(x)
+            clouds.append(parts[0] if parts else x[:0])
         out = []
         for s, idx in merge_spheres(clouds, cfg):
             out.append(_model_dict([tracks[i] for i in idx], s.centre, None, None, None, s.inliers, radius=s.radius))
+        log(f"model: {len(tracks)} track clouds -> {len(out)} sphere models (thesis method)")
         return out
     if cfg.kind != "cuboid":
         raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
     fits = []
     for t, xyz in zip(tracks, cleaned):
         parts = split_objects(xyz)
-        fits.append(fit_cuboid(parts[0], t.observations, ground_z) if parts else None)
-    groups = group_tracks(tracks, fits)
+        ok = parts and len(parts[0]) >= cfg.cuboid_min_points
+        fits.append(fit_cuboid(parts[0], t.observations, ground_z) if ok else None)
+    groups = group_tracks(tracks, fits, cleaned)
     models = []
     for g in groups:
         xyz = np.concatenate([cleaned[i] for i in g])
         parts = split_objects(xyz)
-        if not parts or len(parts[0]) < 6:
-            continue
+        if not parts or len(parts[0]) < cfg.cuboid_min_points:
+            continue  # a few stray points that no container explains
         obs = [o for i in g for o in tracks[i].observations]
         fit = fit_cuboid(parts[0], obs, ground_z)
-        if fit is None:
+        if fit is None or fit.residual_m > cfg.cuboid_max_residual:
             continue
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")

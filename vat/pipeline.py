@@ -24,7 +24,7 @@ class Stage:
     entry: str  # "module:function", called as function(workspace, cfg, log=...)
     needs: tuple  # artifacts (relative to the workspace) that must exist first
     makes: tuple  # artifacts it writes
-    config_section: str
+    config_section: str | None  # the Config section passed to the stage (None: none)
 
 
 STAGES = (
@@ -32,8 +32,9 @@ STAGES = (
     Stage("detect", "vat.detect:detect_workspace", ("survey",), ("detections",), "detect"),
     Stage("track", "vat.track:track_workspace", ("detections",), ("tracks",), "track"),
     Stage("identify", "vat.identify:identify_workspace", ("tracks",), ("tags.json",), "identify"),
-    Stage("reconstruct", "vat.reconstruct:reconstruct_workspace", ("tracks",), ("sparse", "clouds"), "reconstruct"),
-    Stage("model", "vat.model:model_workspace", ("clouds",), ("inventory.json",), "model"),
+    Stage("reconstruct", "vat.reconstruct:reconstruct", ("tracks",), ("sparse", "clouds"), "reconstruct"),
+    Stage("model", "vat.model:model_workspace", ("clouds",), ("models.json",), "model"),
+    Stage("inventory", "vat.inventory:inventory_workspace", ("models.json",), ("inventory.json",), None),
 )
 
 
@@ -46,7 +47,7 @@ def stage_function(stage: Stage):
 
 
 def _stamp_key(stage: Stage, cfg: Config) -> str:
-    section = cfg.to_dict()[stage.config_section]
+    section = cfg.to_dict()[stage.config_section] if stage.config_section else {}
     return hashlib.sha256(json.dumps(section, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -76,7 +77,10 @@ def run(workspace, cfg: Config | None = None, log=print) -> dict:
             continue
         log(f"run: {stage.name} ...")
         t0 = time.time()
-        fn(workspace, getattr(cfg, stage.config_section), log=log)
+        if stage.config_section:
+            fn(workspace, getattr(cfg, stage.config_section), log=log)
+        else:
+            fn(workspace, log=log)
         write_text(stamp, key + "\n")
         report[stage.name] = "ran"
         log(f"run: {stage.name} done in {time.time() - t0:.1f} s")

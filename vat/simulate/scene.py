@@ -161,6 +161,43 @@ def _color(where, v):
     raise VatError(where, f"field 'color' must be a name or [r, g, b] 0..255, got {v!r}")
 
 
+def _footprint(c: ContainerSpec) -> np.ndarray:
+    L, W, _ = c.size
+    ca, sa = np.cos(c.yaw), np.sin(c.yaw)
+    local = np.array([[-L / 2, -W / 2], [L / 2, -W / 2], [L / 2, W / 2], [-L / 2, W / 2]])
+    return local @ np.array([[ca, sa], [-sa, ca]]) + c.center
+
+
+def _rectangles_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Separating-axis test for two convex quadrilaterals."""
+    for poly in (a, b):
+        for k in range(4):
+            e = poly[(k + 1) % 4] - poly[k]
+            n = np.array([-e[1], e[0]])
+            pa, pb = a @ n, b @ n
+            if pa.max() <= pb.min() + 1e-9 or pb.max() <= pa.min() + 1e-9:
+                return False
+    return True
+
+
+def _check_layout(where, containers, route):
+    """Containers may stand as close as real ones do, but not inside each other, and the
+    robot's route must not walk through one."""
+    fps = [_footprint(c) for c in containers]
+    for i in range(len(fps)):
+        for j in range(i + 1, len(fps)):
+            if _rectangles_overlap(fps[i], fps[j]):
+                raise VatError(where, f"containers {containers[i].id} and {containers[j].id} overlap")
+    for c, fp in zip(containers, fps):
+        for k in range(len(route) - 1):
+            seg = np.array([route[k] + (route[k + 1] - route[k]) * t for t in np.linspace(0, 1, 200)])
+            ca, sa = np.cos(c.yaw), np.sin(c.yaw)
+            d = seg - c.center
+            u, v = d @ np.array([ca, sa]), d @ np.array([-sa, ca])
+            if np.any((np.abs(u) < c.size[0] / 2 + 0.4) & (np.abs(v) < c.size[1] / 2 + 0.4)):
+                raise VatError(where, f"the route's segment {k + 1} runs through container {c.id}")
+
+
 def load_scene(path) -> Scene:
     path = Path(path)
     if not path.is_file():
@@ -241,6 +278,7 @@ def parse_scene(doc: dict, where: str = "scene") -> Scene:
                                         np.radians(_num(w, c, "yaw_deg", 0.0)), code, tag))
     if not containers:
         raise VatError(where, "field 'containers' must list at least one container")
+    _check_layout(where, containers, pts)
     tag_ids = [c.tag.id for c in containers if c.tag]
     if len(tag_ids) != len(set(tag_ids)):
         raise VatError(where, "two containers carry the same tag ID")
