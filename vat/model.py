@@ -62,7 +62,17 @@ class TrackCloud:
     observations: list = field(default_factory=list)
     tag_id: int | None = None
     iso_code: str | None = None
+    code_votes: dict = field(default_factory=dict)  # ISO 6346 code -> frames that read it
     frames: list = field(default_factory=list)
+
+    @property
+    def strong_code(self) -> str | None:
+        """A code read in at least two frames: firm enough to keep two tracks apart.  A
+        misread that happens to pass the check digit is rarely repeated."""
+        if not self.code_votes:
+            return None
+        code, n = max(self.code_votes.items(), key=lambda kv: (kv[1], kv[0]))
+        return code if n >= 2 else None
 
 
 # ------------------------------------------------------------------- point cleaning
@@ -404,7 +414,7 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     (tag ID, ISO code) are never joined."""
     n = len(tracks)
     parent = list(range(n))
-    ident = [[t.tag_id, t.iso_code] for t in tracks]
+    ident = [[t.tag_id, t.strong_code] for t in tracks]
 
     def find(a):
         while parent[a] != a:
@@ -500,8 +510,12 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
         doc = json.loads(p.read_text())
         for tr in doc.get("tracks", []):
             t = by_name.get(tr.get("track"))
-            if t is not None and tr.get(key) is not None:
+            if t is None:
+                continue
+            if tr.get(key) is not None:
                 setattr(t, attr, tr[key])
+            if attr == "iso_code":
+                t.code_votes = dict(tr.get("votes") or ({tr[key]: 1} if tr.get(key) else {}))
 
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
@@ -542,7 +556,11 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
 
 def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:
     tag = next((t.tag_id for t in tracks if t.tag_id is not None), None)
-    code = next((t.iso_code for t in tracks if t.iso_code is not None), None)
+    votes: dict[str, int] = {}
+    for t in tracks:
+        for c, n in (t.code_votes or ({t.iso_code: 1} if t.iso_code else {})).items():
+            votes[c] = votes.get(c, 0) + n
+    code = max(votes, key=lambda c: (votes[c], c)) if votes else None
     frames = sorted({f for t in tracks for f in t.frames})
     d = {"center": [round(float(v), 4) for v in centre], "tag_id": tag, "iso_code": code,
          "size_class": size_class, "heading_deg": None if yaw is None else round(float(np.degrees(yaw)), 3),

@@ -1,0 +1,133 @@
+"""Identification: which container each track shows, from the AprilTags and the ISO 6346
+codes found inside its boxes.
+
+in:  the survey and ``WORKSPACE/tracks/cN.txt``.
+out: ``WORKSPACE/tags.json``: per track the tag ID by vote over its frames, and the tag's
+     fused position in ``vision`` with its spread; every detection with its pose
+     ``T_vision_tag = T_vision_body * T_body_camera * T_camera_tag`` (IPPE-square PnP on the
+     fisheye corners, tag size from the config);
+     ``WORKSPACE/codes.json``: per track the ISO 6346 code by vote over its best frames
+     (only codes with a right check digit are ever read).
+
+Only tags inside a track's (slightly enlarged) box count, as in the thesis.  Tags are
+searched on the raw fisheye crop: corners and pose then use the exact lens model, and the
+crop costs no undistortion.
+"""
+from __future__ import annotations
+
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from .config import IdentifyConfig
+from .io import write_json
+from .mot import read_mot
+from .survey import load_survey, read_image
+
+OCR_FRAMES_PER_TRACK = 4
+"""OCR reads a track's largest boxes only: the code is legible when the box is big, and
+each OCR pass costs far more than a tag search."""
+
+
+def _crop_box(box, margin, w, h):
+    x1, y1, x2, y2 = box
+    mw, mh = (x2 - x1) * margin, (y2 - y1) * margin
+    return (int(max(0, np.floor(x1 - mw))), int(max(0, np.floor(y1 - mh))),
+            int(min(w, np.ceil(x2 + mw))), int(min(h, np.ceil(y2 + mh))))
+
+
+def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, tracks_dir=None,
+                       read_codes_too: bool = True) -> dict:
+    from .tags import detect_tags, tag_pose
+    if read_codes_too:
+        from .codes import read_codes
+    cfg = cfg or IdentifyConfig()
+    ws = Path(workspace)
+    survey = load_survey(ws, check_images=False)
+    tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"
+    frames = {f.index: f for f in survey.frames}
+    # Per image, the track boxes in it.
+    by_image = defaultdict(list)
+    areas = defaultdict(list)
+    for cam in survey.cameras:
+        p = tdir / f"{cam}.txt"
+        if not p.is_file():
+            continue
+        for row in read_mot(p):
+            fi, tid = int(row[0]) - 1, int(row[1])
+            if fi in frames and cam in frames[fi].images:
+                box = (row[2], row[3], row[2] + row[4], row[3] + row[5])
+                by_image[(fi, cam)].append((f"{cam}:{tid}", box))
+                areas[f"{cam}:{tid}"].append((row[4] * row[5], fi, cam, box))
+    ocr_jobs = set()
+    if read_codes_too:
+        for name, lst in areas.items():
+            for _, fi, cam, box in sorted(lst, reverse=True)[:OCR_FRAMES_PER_TRACK]:
+                ocr_jobs.add((fi, cam, name))
+    detections = []
+    readings = defaultdict(list)
+    t0 = time.time()
+    n_crops = 0
+    keys = sorted(by_image)
+    for k, (fi, cam) in enumerate(keys):
+        f = frames[fi]
+        rc = survey.cameras[cam]
+        img = read_image(survey, f, cam)
+        h, w = img.shape[:2]
+        for name, box in by_image[(fi, cam)]:
+            x0, y0, x1, y1 = _crop_box(box, cfg.box_margin, w, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            crop = img[y0:y1, x0:x1]
+            n_crops += 1
+            for t in detect_tags(crop, cfg.family):
+                corners = t["corners"] + [x0, y0]  # found in the enlarged box: it counts
+                try:
+                    T_camera_tag, err = tag_pose(corners, rc.camera.K, rc.camera.D, cfg.tag_size, fisheye=True)
+                except ValueError:
+                    continue
+                T_vision_tag = f.T_vision_body @ rc.T_body_camera @ T_camera_tag
+                detections.append({"track": name, "frame": fi, "camera": cam, "tag_id": t["id"],
+                                   "corners": corners.round(3).tolist(), "decision_margin": round(t["decision_margin"], 2),
+                                   "reprojection_error_px": round(err, 3),
+                                   "distance_m": round(float(np.linalg.norm(T_camera_tag[:3, 3])), 3),
+                                   "position": T_vision_tag[:3, 3].round(4).tolist()})
+            if (fi, cam, name) in ocr_jobs:
+                readings[name].append(read_codes(img, roi=(x0, y0, x1, y1)))
+        if (k + 1) % max(1, len(keys) // 10) == 0 or k + 1 == len(keys):
+            log(f"identify: {k + 1}/{len(keys)} images, {n_crops} track boxes searched, {len(detections)} tag "
+                f"detections, {time.time() - t0:.0f} s")
+    tracks = []
+    by_track = defaultdict(list)
+    for d in detections:
+        by_track[d["track"]].append(d)
+    for name in sorted(set(areas)):
+        ds = by_track.get(name, [])
+        row = {"track": name, "tag_id": None, "votes": {}, "n_detections": len(ds), "position": None, "spread_m": None}
+        if ds:
+            votes = Counter(d["tag_id"] for d in ds)
+            tag_id, _ = votes.most_common(1)[0]
+            P = np.array([d["position"] for d in ds if d["tag_id"] == tag_id])
+            med = np.median(P, axis=0)
+            row.update(tag_id=int(tag_id), votes={str(k): v for k, v in votes.items()}, position=med.round(4).tolist(),
+                       spread_m=round(float(np.median(np.linalg.norm(P - med, axis=1))), 4))
+        tracks.append(row)
+    write_json(ws / "tags.json", {"family": cfg.family, "tag_size": cfg.tag_size, "tracks": tracks,
+                                  "detections": detections})
+    out = {"tags": tracks}
+    if read_codes_too:
+        from .codes import vote_codes
+        code_rows = []
+        for name in sorted(set(areas)):
+            flat = [r["code"] for rs in readings.get(name, []) for r in rs]
+            code_rows.append({"track": name, "code": vote_codes(readings.get(name, [])),
+                              "votes": dict(Counter(flat)), "readings": len(flat)})
+        write_json(ws / "codes.json", {"tracks": code_rows})
+        out["codes"] = code_rows
+    ided = sum(1 for t in tracks if t["tag_id"] is not None)
+    coded = sum(1 for c in out.get("codes", []) if c["code"])
+    log(f"identify: {ided} of {len(tracks)} tracks carry a tag, {coded} a readable ISO 6346 code "
+        f"({time.time() - t0:.1f} s)")
+    return out
