@@ -108,13 +108,10 @@ def test_rendered_tags_are_detected_at_their_true_corners(full_res, cam, tag_id,
     scene, view = full_res
     t = plan_trajectory(scene.route, scene.speed, scene.yaw_rate).duration if at_end else 0.0
     img, _, camera, T_vision_camera = view(cam, t)
-    gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
-    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), params)
-    corners, ids, _ = det.detectMarkers(gray)
-    assert ids is not None and tag_id in ids.ravel(), f"tag {tag_id} not detected in {cam}"
-    found = corners[list(ids.ravel()).index(tag_id)].reshape(4, 2)
+    from vat.tags import detect_tags
+    found = {t["id"]: t["corners"] for t in detect_tags(img, "tag36h11", backend="apriltag")}
+    assert tag_id in found, f"tag {tag_id} not detected in {cam}"
+    found = found[tag_id]
     uv, valid = project_points(camera, invert_T(T_vision_camera), _true_tag_corners(scene, tag_id))
     assert valid.all()
     err = np.linalg.norm(found - uv, axis=1)

@@ -289,9 +289,9 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
 
 
 def _tag_truth(c) -> dict:
-    """Tag pose in vision: origin at the tag centre, x along the tag's right edge as seen
-    from outside, y downwards, z into the container (the OpenCV/aruco marker convention,
-    corner order top-left, top-right, bottom-right, bottom-left)."""
+    """Tag pose in vision, in AprilTag's convention: origin at the tag centre, x to the
+    right as seen from outside, y down, z into the container; corners in AprilTag's order
+    (bottom-left, bottom-right, top-right, top-left of the upright tag)."""
     L, W, H = c.size
     face = FACE_OF[c.tag.face]
     # Local (container frame) axes of the face seen from outside: right, down, inward.
@@ -305,7 +305,7 @@ def _tag_truth(c) -> dict:
     T_vision_container = make_T(rot_z(c.yaw), [c.center[0], c.center[1], 0.0])
     T_vision_tag = T_vision_container @ make_T(R_local, centre_local)
     s = c.tag.size / 2
-    corners_tag = np.array([[-s, -s, 0], [s, -s, 0], [s, s, 0], [-s, s, 0]])
+    corners_tag = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]])
     corners = corners_tag @ T_vision_tag[:3, :3].T + T_vision_tag[:3, 3]
     q, t = quat_t_from_T(T_vision_tag)
     return {"tag_id": c.tag.id, "container": c.id, "face": c.tag.face, "size": c.tag.size,

@@ -334,8 +334,10 @@ def backdrop(rng: np.random.Generator, center, radius: float = 110.0) -> Backdro
 
 
 def tag_bitmap(tag_id: int) -> np.ndarray:
-    """tag36h11 marker as an (8, 8) array of 0 (black) / 1 (white) cells, border included."""
+    """tag36h11 marker as an (8, 8) array of 0 (black) / 1 (white) cells, border included,
+    upright as the AprilTag project prints it (row 0 at the top)."""
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
     img = cv2.aruco.generateImageMarker(d, int(tag_id), 8, borderBits=1)
-    return (img > 127).astype(np.float32)
+    # OpenCV draws AprilTag markers turned by 180 degrees from the official images.
+    return np.rot90(img > 127, 2).astype(np.float32)
 
