@@ -48,3 +48,21 @@ def test_track_a_mot_detection_file(tmp_path):
     assert r.returncode == 0, r.stderr
     r = run("evaluate", "--mot-gt", gt, "--mot-res", out)
     assert r.returncode == 0 and "62.7" in r.stdout
+
+
+def test_tags_and_codes_on_plain_images(tmp_path):
+    import json
+    import shutil
+    r = run("tags", "--images", shared("apriltag", "apriltag-test"), "--out", tmp_path / "tags.json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "tags.json").read_text())
+    assert sum(len(im["tags"]) for im in doc["images"]) == 47
+    folder = tmp_path / "one"
+    folder.mkdir()
+    src = sorted(shared("iso6346", "gate-photos").glob("*/*.jpg"))[0]
+    shutil.copy(src, folder / src.name)
+    r = run("read-codes", "--images", folder, "--out", tmp_path / "codes.json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((tmp_path / "codes.json").read_text())["images"][0]["file_name"] == src.name
+    r = run("tags", "--images", tmp_path / "nowhere", "--out", tmp_path / "x.json")
+    assert r.returncode == 2 and "image folder not found" in r.stderr

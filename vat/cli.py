@@ -66,6 +66,26 @@ def cmd_track(args):
     fn(args.workspace, _cfg(args).track, log=_log)
 
 
+def cmd_identify(args):
+    from .identify import identify_workspace
+    identify_workspace(args.workspace, _cfg(args).identify, log=_log, tracks_dir=args.tracks,
+                       read_codes_too=not args.no_codes)
+
+
+def cmd_tags(args):
+    from .tags import tags_on_images
+    doc = tags_on_images(args.images, args.out, family=args.family, backend=args.backend)
+    n = sum(len(im["tags"]) for im in doc["images"])
+    _log(f"tags: {n} tags in {len(doc['images'])} images -> {args.out}")
+
+
+def cmd_read_codes(args):
+    from .codes import codes_on_images
+    doc = codes_on_images(args.images, args.out)
+    n = sum(len(im["codes"]) for im in doc["images"])
+    _log(f"read-codes: {n} valid ISO 6346 codes in {len(doc['images'])} images -> {args.out}")
+
+
 def cmd_reconstruct(args):
     from .reconstruct import reconstruct
     reconstruct(args.workspace, _cfg(args).reconstruct, tracks_dir=args.tracks, log=_log)
@@ -169,6 +189,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="TRACKS.txt", help="output MOTChallenge tracks (with --mot-det)")
     s.add_argument("--preset", choices=["sort"], help="sort: the paper's max_age 1, min_hits 3, IoU 0.3")
     s.set_defaults(func=cmd_track)
+
+    s = sub.add_parser("identify", parents=[common], help="stage 4: AprilTags and ISO 6346 codes inside the track boxes")
+    s.add_argument("workspace")
+    s.add_argument("--tracks", metavar="DIR", help="per-camera tracks (default WORKSPACE/tracks)")
+    s.add_argument("--no-codes", action="store_true", help="tags only (OCR takes about a second per box)")
+    s.set_defaults(func=cmd_identify)
+
+    s = sub.add_parser("tags", parents=[common], help="AprilTags on a folder of plain images")
+    s.add_argument("--images", required=True, metavar="DIR")
+    s.add_argument("--out", required=True, metavar="JSON")
+    s.add_argument("--family", default="tag36h11")
+    s.add_argument("--backend", default="auto", choices=["auto", "apriltag", "aruco"])
+    s.set_defaults(func=cmd_tags)
+
+    s = sub.add_parser("read-codes", parents=[common], help="ISO 6346 container codes on a folder of plain images")
+    s.add_argument("--images", required=True, metavar="DIR")
+    s.add_argument("--out", required=True, metavar="JSON")
+    s.set_defaults(func=cmd_read_codes)
 
     s = sub.add_parser("reconstruct", parents=[common], help="stage 5: masked SIFT triangulated with the known poses (pycolmap)",
                        description="Features inside the track boxes, matched with the known rig poses, triangulated "
