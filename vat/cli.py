@@ -58,12 +58,15 @@ def cmd_track(args):
         return
     if not args.workspace:
         raise VatError("track", "give a WORKSPACE, or --mot-det DET.txt --out TRACKS.txt")
-    from .pipeline import STAGES, stage_function
-    fn = stage_function(next(s for s in STAGES if s.name == "track"))
-    if fn is None:
-        raise VatError(args.workspace, "tracking a workspace needs its detections, and this version has no "
-                                       "detection stage yet; use --mot-det for a MOTChallenge detection file")
-    fn(args.workspace, _cfg(args).track, log=_log)
+    from .track import import_tracks, track_workspace
+    if args.import_dir:
+        import_tracks(args.workspace, args.import_dir, fmt=args.format, log=_log)
+        return
+    cfg = _cfg(args).track
+    if args.preset:
+        from .track import PRESETS
+        cfg = PRESETS[args.preset]
+    track_workspace(args.workspace, cfg, log=_log)
 
 
 def cmd_identify(args):
@@ -183,11 +186,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_run)
 
     s = sub.add_parser("track", parents=[common], help="stage 3: per-camera SORT / ego-motion tracking",
-                       description="Track a workspace's detections, or a MOTChallenge detection file (--mot-det).")
+                       description="Track a workspace's detections per camera (tracker: ego by default, "
+                                   "--set track.tracker=sort for the paper's SORT), import tracks made elsewhere "
+                                   "(--import), or track a MOTChallenge detection file (--mot-det).")
     s.add_argument("workspace", nargs="?")
     s.add_argument("--mot-det", metavar="DET.txt", help="MOTChallenge detections to track instead of a workspace")
     s.add_argument("--out", metavar="TRACKS.txt", help="output MOTChallenge tracks (with --mot-det)")
     s.add_argument("--preset", choices=["sort"], help="sort: the paper's max_age 1, min_hits 3, IoU 0.3")
+    s.add_argument("--import", dest="import_dir", metavar="DIR",
+                   help="import per-camera tracks (cN.txt MOTChallenge, or CVAT MOT 1.1 exports) instead of tracking")
+    s.add_argument("--format", choices=["mot", "cvat"], default="mot", help="format of --import")
     s.set_defaults(func=cmd_track)
 
     s = sub.add_parser("identify", parents=[common], help="stage 4: AprilTags and ISO 6346 codes inside the track boxes")
