@@ -7,7 +7,8 @@ out: ``inventory.json``, ``inventory.csv``, ``inventory.geojson`` (footprints as
      (the models as one triangle mesh), ``trajectory.ply`` (the robot's path as a line set).
      All open in MeshLab, CloudCompare and Open3D.
 
-Per container: its id, AprilTag ID and/or ISO 6346 code, centre (x, y, z), size class,
+Per container: its id, AprilTag ID and/or ISO 6346 code (with the number of frames that read
+it: a code read once is a weaker claim than one read in several frames), centre (x, y, z), size class,
 heading (degrees, counter-clockwise from the vision x axis, modulo 180), footprint polygon,
 number of points, the tracks and cameras that saw it, first and last frame, uncertainty (m).
 """
@@ -23,7 +24,7 @@ import numpy as np
 from .errors import VatError
 from .io import atomic_path, write_json, write_text
 
-CSV_FIELDS = ["id", "tag_id", "iso_code", "x", "y", "z", "size_class", "heading_deg", "n_points", "cameras",
+CSV_FIELDS = ["id", "tag_id", "iso_code", "iso_code_votes", "x", "y", "z", "size_class", "heading_deg", "n_points", "cameras",
               "tracks", "first_frame", "last_frame", "uncertainty_m"]
 
 _PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180],
@@ -53,7 +54,7 @@ def write_inventory(workspace, log=print) -> list[dict]:
     doc = load_models(ws)
     items = []
     for m in doc["containers"]:
-        items.append({k: m.get(k) for k in ("id", "tag_id", "iso_code", "center", "size_class", "heading_deg",
+        items.append({k: m.get(k) for k in ("id", "tag_id", "iso_code", "iso_code_votes", "center", "size_class", "heading_deg",
                                             "footprint", "size", "radius", "n_points", "tracks", "cameras",
                                             "first_frame", "last_frame", "uncertainty_m")})
     inv = {"frame": "vision", "units": "m", "model_kind": doc.get("kind"), "count": len(items), "containers": items}
@@ -64,7 +65,8 @@ def write_inventory(workspace, log=print) -> list[dict]:
     w.writerow(CSV_FIELDS)
     for it in items:
         x, y, z = it["center"]
-        w.writerow([it["id"], "" if it["tag_id"] is None else it["tag_id"], it["iso_code"] or "", x, y, z,
+        w.writerow([it["id"], "" if it["tag_id"] is None else it["tag_id"], it["iso_code"] or "",
+                    it.get("iso_code_votes") or 0, x, y, z,
                     it["size_class"] or "", "" if it["heading_deg"] is None else it["heading_deg"], it["n_points"],
                     " ".join(it["cameras"] or []), " ".join(it["tracks"] or []), it["first_frame"], it["last_frame"],
                     "" if it["uncertainty_m"] is None else it["uncertainty_m"]])

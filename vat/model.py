@@ -561,8 +561,9 @@ def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> 
         for c, n in (t.code_votes or ({t.iso_code: 1} if t.iso_code else {})).items():
             votes[c] = votes.get(c, 0) + n
     code = max(votes, key=lambda c: (votes[c], c)) if votes else None
+    code_votes = votes.get(code, 0) if code else 0
     frames = sorted({f for t in tracks for f in t.frames})
-    d = {"center": [round(float(v), 4) for v in centre], "tag_id": tag, "iso_code": code,
+    d = {"center": [round(float(v), 4) for v in centre], "tag_id": tag, "iso_code": code, "iso_code_votes": code_votes,
          "size_class": size_class, "heading_deg": None if yaw is None else round(float(np.degrees(yaw)), 3),
          "footprint": None, "n_points": int(n_points), "tracks": sorted(t.name for t in tracks),
          "cameras": sorted({t.name.split(":")[0] for t in tracks}),

@@ -133,6 +133,12 @@ def topdown(workspace, out) -> Path:
         ax.annotate(_label(m), m["center"][:2], color=col, fontsize=8, ha="center", va="bottom", weight="bold")
     ax.plot(path[:, 0], path[:, 1], "-o", color="tab:orange", ms=2, lw=1, label="robot path")
     ax.plot(path[0, 0], path[0, 1], "^", color="tab:orange", ms=10)
+    # Frame the containers and the path; stray far points would shrink the plot.
+    keep = [path[:, :2]] + [np.asarray(m.get("footprint") or [m["center"][:2]]) for m in models]
+    ext = np.vstack(keep)
+    lo, hi = ext.min(axis=0) - 6, ext.max(axis=0) + 6
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, vision)")
     ax.set_ylabel("y (m, vision)")
