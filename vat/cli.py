@@ -128,6 +128,15 @@ def cmd_render(args):
     _log(f"render: wrote {out} and {top}")
 
 
+def cmd_diff(args):
+    from .diff import diff_workspaces, evaluate_diff
+    res = diff_workspaces(args.old, args.new, args.out, log=_log)
+    if (Path(args.new) / "truth" / "changes.json").is_file() and (Path(args.old) / "truth").is_dir():
+        ev = evaluate_diff(res, args.old, args.new)
+        _log(f"diff: against truth: precision {ev['precision']:.2f}, recall {ev['recall']:.2f} "
+             f"({ev['true_positives']} right, {ev['false_positives']} false, {ev['false_negatives']} missed)")
+
+
 def cmd_evaluate(args):
     if args.mot_gt or args.mot_res:
         if not (args.mot_gt and args.mot_res):
@@ -249,6 +258,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("workspace")
     s.add_argument("--scale", type=float, default=1.0, help="image scale (1.0 keeps the originals)")
     s.set_defaults(func=cmd_import)
+
+    s = sub.add_parser("diff", parents=[common], help="what moved, what is new, what is gone between two surveys",
+                       description="Match two workspaces' inventories (by tag/code, else by position) after aligning "
+                                   "their vision frames if needed; writes NEW/diff/changes.json, .csv and .png.")
+    s.add_argument("old")
+    s.add_argument("new")
+    s.add_argument("--out", metavar="DIR", help="default NEW/diff")
+    s.set_defaults(func=cmd_diff)
 
     s = sub.add_parser("evaluate", parents=[common], help="score a workspace against its truth/ (thesis metrics)",
                        description="Inventory metrics (LA, LAGT, IDA, DM, errors) beside the thesis' table 4.3; "

@@ -539,19 +539,54 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
         fits.append(fit_cuboid(parts[0], t.observations, ground_z) if ok else None)
     groups = group_tracks(tracks, fits, cleaned)
-    models = []
-    for g in groups:
+
+    def fit_group(g):
         xyz = np.concatenate([cleaned[i] for i in g])
         parts = split_objects(xyz)
         if not parts or len(parts[0]) < cfg.cuboid_min_points:
-            continue  # a few stray points that no container explains
-        obs = [o for i in g for o in tracks[i].observations]
-        fit = fit_cuboid(parts[0], obs, ground_z)
+            return None, None  # a few stray points that no container explains
+        fit = fit_cuboid(parts[0], [o for i in g for o in tracks[i].observations], ground_z)
         if fit is None or fit.residual_m > cfg.cuboid_max_residual:
-            continue
+            return None, None
+        return fit, parts[0]
+    fitted = [(g, *fit_group(g)) for g in groups]
+    fitted = [f for f in fitted if f[1] is not None]
+    fitted = _absorb_supported(fitted, tracks, fit_group)
+    models = []
+    for g, fit, _ in fitted:
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
     return models
+
+
+def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5):
+    """A smaller model most of whose points lie on a bigger model (inside its footprint
+    grown by ``margin``, less than a tight row's gap) is part of that container: a small
+    track's partial view fitted on its own lands beside the container it shows."""
+    changed = True
+    while changed:
+        changed = False
+        fitted.sort(key=lambda f: f[1].n_points, reverse=True)
+        for a in range(len(fitted) - 1, 0, -1):
+            g_small, fit_small, pts = fitted[a]
+            for b in range(a):
+                g_big, fit_big, _ = fitted[b]
+                if fit_big.contains_xy(pts[:, :2], margin).mean() < support:
+                    continue
+                ident = lambda g: ([tracks[i].tag_id for i in g if tracks[i].tag_id is not None][:1] or [None])[0]
+                if ident(g_small) is not None and ident(g_big) is not None and ident(g_small) != ident(g_big):
+                    continue
+                g = g_big + g_small
+                fit, p = fit_group(g)
+                if fit is None:
+                    continue
+                fitted[b] = (g, fit, p)
+                del fitted[a]
+                changed = True
+                break
+            if changed:
+                break
+    return fitted
 
 
 def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:

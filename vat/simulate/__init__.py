@@ -150,7 +150,12 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
     rig = spot_cam_rig(scene.image_scale)
     traj = plan_trajectory(scene.route, scene.speed, scene.yaw_rate)
     times = capture_times(traj.duration, scene.fps, scene.drop_prob, rng)
-    poses = [traj.pose(t) for t in times]
+    # The yard is drawn in its own frame; the survey (poses and truth) is written in the
+    # robot's vision frame, which a later survey may start somewhere else.
+    vx, vy, vyaw = scene.vision_frame
+    T_vision_yard = invert_T(make_T(rot_z(vyaw), [vx, vy, 0.0]))
+    poses_yard = [traj.pose(t) for t in times]
+    poses = [T_vision_yard @ T for T in poses_yard]
     walked = np.array([traj.distance_walked(t) for t in times])
     survey_poses = noisy_poses(poses, walked, scene.noise, rng)
     survey_rig = noisy_rig(rig, scene.noise, rng)
@@ -178,7 +183,7 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
         f"{len(frames)} frames over {traj.duration:.1f} s, {len(image_rel)} images "
         f"{rig['c2'].camera.width}x{rig['c2'].camera.height}")
     world = build_world(scene)
-    _STATE.update(world=world, rig=rig, poses=poses, seed=scene.seed, tmp=tmp, image_rel=image_rel,
+    _STATE.update(world=world, rig=rig, poses=poses_yard, seed=scene.seed, tmp=tmp, image_rel=image_rel,
                   rays={c: rc.camera.pixel_rays() for c, rc in rig.items()},
                   rays_ext={c: _extended_rays(rc.camera) for c, rc in rig.items()})
     tasks = sorted(image_rel)
@@ -202,7 +207,7 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
     write_frames(tmp / "survey" / "frames.csv", frames)
     write_rig(tmp / "truth" / "rig.yaml", rig)
     write_frames(tmp / "truth" / "frames.csv", frames_true)
-    _write_truth(tmp / "truth", scene, rig, frames_true, results, scene_path)
+    _write_truth(tmp / "truth", scene, rig, frames_true, results, scene_path, T_vision_yard)
 
     for sub in ("survey", "truth"):
         dst = workspace / sub
@@ -239,22 +244,36 @@ def view_truncation(world: World, camera, T_vision_camera) -> dict:
     return _truncation(world, camera, _extended_rays(camera), T_vision_camera)
 
 
-def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
+def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path, T_vision_yard=None):
+    T_vy = np.eye(4) if T_vision_yard is None else T_vision_yard
+    yaw_off = float(np.arctan2(T_vy[1, 0], T_vy[0, 0]))
+
+    def to_vision(P):
+        P = np.asarray(P, float)
+        return P @ T_vy[:3, :3].T + T_vy[:3, 3]
     containers = []
     tags = []
     for k, c in enumerate(scene.containers):
         L, W, H = c.size
-        corners = box_corners([c.center[0], c.center[1], 0.0], (L, W, H), c.yaw)
+        ctr = to_vision([c.center[0], c.center[1], 0.0])
+        yaw = c.yaw + yaw_off
+        corners = box_corners(ctr, (L, W, H), yaw)
         containers.append({
             "id": c.id, "index": k + 1, "color": [int(v) for v in c.color], "code": c.code,
             "tag_id": c.tag.id if c.tag else None, "size_class": c.size_class, "size": [L, W, H],
-            "center": [c.center[0], c.center[1], H / 2], "yaw_deg": float(np.degrees(c.yaw)),
+            "center": [float(ctr[0]), float(ctr[1]), H / 2], "yaw_deg": float(np.degrees(yaw)),
             "corners": corners.round(4).tolist(),
-            "footprint": footprint(c.center, L, W, c.yaw).round(4).tolist()})
+            "footprint": footprint(ctr[:2], L, W, yaw).round(4).tolist()})
         if c.tag:
-            tags.append(_tag_truth(c))
+            t = _tag_truth(c, T_vy)
+            tags.append(t)
     write_json(dst / "containers.json", {"containers": containers})
     write_json(dst / "tags.json", {"tag_family": "tag36h11", "tags": tags})
+    vx, vy, vyaw = scene.vision_frame
+    write_json(dst / "changes.json", {
+        "note": "true changes from the base scene, positions in the yard frame; vision_frame is where this "
+                "survey's vision frame lies in the yard",
+        "vision_frame": {"x": vx, "y": vy, "yaw_deg": float(np.degrees(vyaw))}, "changes": scene.changes})
     shutil.copyfile(scene_path, dst / "scene.yaml")
 
     # COCO boxes and MOT tracks.
@@ -288,7 +307,7 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path):
         (dst / "mot" / f"{cam}.txt").write_text("".join(",".join(str(v) for v in r) + "\n" for r in rows))
 
 
-def _tag_truth(c) -> dict:
+def _tag_truth(c, T_vision_yard=None) -> dict:
     """Tag pose in vision, in AprilTag's convention: origin at the tag centre, x to the
     right as seen from outside, y down, z into the container; corners in AprilTag's order
     (bottom-left, bottom-right, top-right, top-left of the upright tag)."""
@@ -302,7 +321,8 @@ def _tag_truth(c) -> dict:
     down = np.array([0.0, 0.0, -1.0])
     centre_local = outward * half + right * c.tag.offset + np.array([0, 0, c.tag.height])
     R_local = np.stack([right, down, -outward], axis=1)
-    T_vision_container = make_T(rot_z(c.yaw), [c.center[0], c.center[1], 0.0])
+    T_vision_container = (np.eye(4) if T_vision_yard is None else T_vision_yard) @ \
+        make_T(rot_z(c.yaw), [c.center[0], c.center[1], 0.0])
     T_vision_tag = T_vision_container @ make_T(R_local, centre_local)
     s = c.tag.size / 2
     corners_tag = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]])

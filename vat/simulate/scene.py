@@ -11,6 +11,8 @@
     capture: {fps: 1.7, drop_prob: 0.1, image_drop_prob: 0.0}
     robot: {speed: 0.8, yaw_rate_deg: 30}
     route: [[0, 0], [26, 0], [26, -8]]             # waypoints (m); turns in place at each
+    vision_frame: {x: 0, y: 0, yaw_deg: 0}   # where the robot's vision frame starts, in the yard:
+                                # another survey may start elsewhere (poses and truth are in it)
     noise:                      # errors the survey carries (truth/ keeps the exact values)
       position_sigma: 0.0       # m, white noise on T_vision_body
       drift_per_m: 0.0          # m of random-walk position drift per metre walked
@@ -29,6 +31,14 @@
       - {type: car, center: [9, -3.8], yaw_deg: 0, color: silver}
       - {type: pallet, center: [...]}      # car | pallet | scaffolding | box
       - {type: box, center: [...], size: [l, w, h], color: ...}
+
+A scene override (the same yard later: ``vat simulate week2.yaml WS``)::
+
+    base: thesis_sunny.yaml     # relative to this file
+    move: {B1: {center: [5.0, 8.8]}}
+    remove: [G1]
+    add: [{id: N1, size: 20ft, color: green, center: [14.0, -7.0], code: ...}]
+    route: [...]                # any top-level field may be replaced
 
 Container local frame: x along the length (``front`` end at +x, ``door`` end at -x),
 y across (``left`` side at +y, ``right`` at -y), z up from the ground.
@@ -118,6 +128,8 @@ class Scene:
     occluders: list[OccluderSpec] = field(default_factory=list)
     noise: dict = field(default_factory=dict)
     source: str = ""
+    vision_frame: tuple = (0.0, 0.0, 0.0)  # (x, y, yaw rad) of the survey's vision origin in the yard
+    changes: list = field(default_factory=list)  # true changes from a base scene (overrides)
 
 
 NOISE_KEYS = {"position_sigma": 0.0, "drift_per_m": 0.0, "yaw_drift_deg_per_m": 0.0,
@@ -198,7 +210,20 @@ def _check_layout(where, containers, route):
                 raise VatError(where, f"the route's segment {k + 1} runs through container {c.id}")
 
 
+def _vision_frame(where, v):
+    if v is None:
+        return (0.0, 0.0, 0.0)
+    if not isinstance(v, dict):
+        raise VatError(where, "field 'vision_frame' must be {x, y, yaw_deg}")
+    return (_num(f"{where}: vision_frame", v, "x", 0.0), _num(f"{where}: vision_frame", v, "y", 0.0),
+            np.radians(_num(f"{where}: vision_frame", v, "yaw_deg", 0.0)))
+
+
 def load_scene(path) -> Scene:
+    return parse_scene(load_scene_doc(path), str(path))
+
+
+def load_scene_doc(path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise VatError(path, "scene file not found")
@@ -208,7 +233,43 @@ def load_scene(path) -> Scene:
         raise VatError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(doc, dict):
         raise VatError(path, "a scene must be a YAML mapping")
-    return parse_scene(doc, str(path))
+    if "base" in doc:
+        doc = apply_changes(load_scene_doc(path.parent / doc["base"]), doc, str(path))
+    return doc
+
+
+def apply_changes(base: dict, override: dict, where: str) -> dict:
+    """A scene override: the same yard a week later.  ``base`` (a scene file, relative to
+    the override) with containers ``move``d (id -> new centre/yaw), ``remove``d (ids) and
+    ``add``ed (container entries), and any top-level field replaced (route, weather, seed,
+    vision_frame, ...).  The true changes are written to ``truth/changes.json``."""
+    import copy
+    doc = copy.deepcopy(base)
+    by_id = {str(c.get("id")): c for c in doc.get("containers") or []}
+    changes = []
+    for cid in override.get("remove") or []:
+        if str(cid) not in by_id:
+            raise VatError(f"{where}: remove", f"no container {cid} in the base scene")
+        doc["containers"].remove(by_id.pop(str(cid)))
+        changes.append({"change": "missing", "id": str(cid)})
+    for cid, mv in (override.get("move") or {}).items():
+        if str(cid) not in by_id:
+            raise VatError(f"{where}: move", f"no container {cid} in the base scene")
+        if not isinstance(mv, dict) or not ({"center", "yaw_deg"} & set(mv)):
+            raise VatError(f"{where}: move.{cid}", "give a new 'center' and/or 'yaw_deg'")
+        c = by_id[str(cid)]
+        old = (list(c["center"]), float(c.get("yaw_deg", 0.0)))
+        c.update({k: mv[k] for k in ("center", "yaw_deg") if k in mv})
+        changes.append({"change": "moved", "id": str(cid), "from": old[0], "to": list(c["center"]),
+                        "yaw_from_deg": old[1], "yaw_to_deg": float(c.get("yaw_deg", 0.0))})
+    for c in override.get("add") or []:
+        doc.setdefault("containers", []).append(c)
+        changes.append({"change": "new", "id": str(c.get("id"))})
+    for k, v in override.items():
+        if k not in ("base", "move", "remove", "add"):
+            doc[k] = v
+    doc["_changes"] = changes
+    return doc
 
 
 def parse_scene(doc: dict, where: str = "scene") -> Scene:
@@ -317,4 +378,6 @@ def parse_scene(doc: dict, where: str = "scene") -> Scene:
         occluders=occluders,
         noise=noise,
         source=where,
+        vision_frame=_vision_frame(where, doc.get("vision_frame")),
+        changes=list(doc.get("_changes") or []),
     )
