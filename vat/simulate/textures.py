@@ -60,12 +60,20 @@ def _corrugation(n: int, ppm: float, pitch: float) -> np.ndarray:
     return cv2.GaussianBlur(slope.reshape(1, -1), (0, 0), 0.6).ravel()
 
 
+_MARKINGS = None  # while a face is painted: where its code markings are (rust spares them)
+
+
 def _text(img, text, org, height_px, color, thickness=None, font=cv2.FONT_HERSHEY_DUPLEX):
     scale = height_px / 22.0
     th = thickness or max(1, int(round(height_px / 9)))
     # putText draws on 8-bit images only: draw a coverage mask, then blend the paint in.
     mask = np.zeros(img.shape[:2], np.uint8)
     cv2.putText(mask, text, (int(org[0]), int(org[1])), font, scale, 255, th, cv2.LINE_AA)
+    if _MARKINGS is not None and _MARKINGS.shape == mask.shape:
+        (tw, tht), _ = cv2.getTextSize(text, font, scale, th)
+        pad = int(0.3 * tht)
+        cv2.rectangle(_MARKINGS, (int(org[0]) - pad, int(org[1]) - tht - pad), (int(org[0]) + tw + pad, int(org[1]) + pad),
+                      1.0, -1)
     a = (mask.astype(np.float32) / 255.0)[..., None]
     img *= 1 - a
     img += a * np.array(color, np.float32)
@@ -73,7 +81,7 @@ def _text(img, text, org, height_px, color, thickness=None, font=cv2.FONT_HERSHE
     return w
 
 
-def _weather(img: np.ndarray, rng: np.random.Generator, ppm: float, amount: float = 1.0) -> np.ndarray:
+def _weather(img: np.ndarray, rng: np.random.Generator, ppm: float, amount: float = 1.0, keep=None) -> np.ndarray:
     """Fading, dirt streaks, rust patches and scratches on a painted wall (float32 BGR 0..255)."""
     h, w = img.shape[:2]
     fade = fractal_noise(h, w, rng, base_cells=3, octaves=4)
@@ -87,6 +95,9 @@ def _weather(img: np.ndarray, rng: np.random.Generator, ppm: float, amount: floa
     img *= (1.0 - 0.14 * amount * streak)[..., None]
     rust_n = fractal_noise(h, w, rng, base_cells=max(w, h) / ppm * 1.5, octaves=5)
     rust = np.clip((rust_n - 0.45) * 6.0, 0, 1) * amount
+    if keep is not None:
+        # Markings are kept legible (ISO 6346 requires it): rust spares them mostly.
+        rust *= 1.0 - 0.85 * keep
     rust_col = np.array([28, 55, 105], np.float32) * (0.8 + 0.4 * rng.random())
     img = img * (1 - rust[..., None]) + rust_col * rust[..., None]
     for _ in range(int(amount * w * h / ppm ** 2 * 1.5)):
@@ -127,10 +138,12 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
             slope[h - rail:h - rail + 2, :] = -0.8
         return img, slope
 
+    global _MARKINGS
     # Sides: corrugation pitch 0.278 m (a common side-panel pitch).
     for face in ("+y", "-y"):
         img, slope = wall(L, 0.278)
         w, h = img.shape[1], img.shape[0]
+        _MARKINGS = np.zeros((h, w), np.float32)
         if code:
             # ISO 6346 marking near the top corner at the door end, as painted on real boxes.
             door_at_right = face == "+y"  # +y side seen from outside: the door end (-x) is on the right
@@ -151,12 +164,14 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
         px, py = int(rng.uniform(0.15, 0.3) * w), int(h - 0.6 * ppm)
         cv2.rectangle(img, (px, py), (px + int(0.25 * ppm), py + int(0.16 * ppm)), (190, 190, 185), -1)
         _clear_tag_patch(img, spec, face, L, H, base, ppm)
-        img = _weather(img, rng, ppm)
+        img = _weather(img, rng, ppm, keep=cv2.GaussianBlur(_MARKINGS, (0, 0), 3))
+        _MARKINGS = None
         out[face] = _pack(img, slope)
 
     # Door end: two doors, four locking bars, hinges, the code on the right door.
     img, slope = wall(W, 0.10)
     h, w = img.shape[:2]
+    _MARKINGS = np.zeros((h, w), np.float32)
     mid = w // 2
     cv2.line(img, (mid, 0), (mid, h), tuple(float(c) * 0.5 for c in base), max(1, int(0.015 * ppm)))
     slope[:, mid - 2:mid + 2] = 0
@@ -186,7 +201,8 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
         for i, line in enumerate(("MAX GROSS 30480 KG", "TARE 2200 KG", "NET 28280 KG")):
             _text(img, line, (int(0.08 * ppm), int(0.5 * ppm) + i * int(0.08 * ppm)), int(0.05 * ppm), ink, 1)
     _clear_tag_patch(img, spec, "-x", W, H, base, ppm)
-    img = _weather(img, rng, ppm)
+    img = _weather(img, rng, ppm, keep=cv2.GaussianBlur(_MARKINGS, (0, 0), 3))
+    _MARKINGS = None
     out["-x"] = _pack(img, slope)
 
     img, slope = wall(W, 0.23)
