@@ -16,11 +16,14 @@ identify:
   family: tag36h11
   tag_size: 0.167
   box_margin: 0.1
+  read_codes: true
 reconstruct:
   ratio: 0.8
   frame_window: 3
   epipolar_px: 5.0
   min_tri_angle_deg: 5.0
+  ba_refine: points
+  ba_prior_sigma_m: 0.05
 model:
   kind: cuboid
   sphere_r_min: 1.0

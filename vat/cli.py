@@ -72,7 +72,7 @@ def cmd_track(args):
 def cmd_identify(args):
     from .identify import identify_workspace
     identify_workspace(args.workspace, _cfg(args).identify, log=_log, tracks_dir=args.tracks,
-                       read_codes_too=not args.no_codes)
+                       read_codes_too=False if args.no_codes else None)
 
 
 def cmd_tags(args):

@@ -50,6 +50,8 @@ class IdentifyConfig:
     """Tag edge length in metres (the black square), thesis: 0.167 m."""
     box_margin: float = 0.10
     """Track boxes are enlarged by this fraction before searching them for tags."""
+    read_codes: bool = True
+    """Also read ISO 6346 codes (OCR, about a second per box; a track's largest boxes only)."""
 
 
 @dataclass
@@ -62,6 +64,14 @@ class ReconstructConfig:
     """Thesis: keep matches within 5 px of the epipolar line from the known poses."""
     min_tri_angle_deg: float = 5.0
     """Thesis minimum parallax 5 degrees (COLMAP's default is 1.5)."""
+    ba_refine: str = "points"
+    """What bundle adjustment refines besides the points, comma-separated: ``points`` (structure
+    only, the default), ``focal``, ``extra`` (intrinsics per camera), ``rig`` (the cameras'
+    mounting, sensor_from_rig), ``positions`` or ``poses`` (the frames, under position priors
+    from the survey); see docs/reconstruction.md for what each measured."""
+    ba_prior_sigma_m: float = 0.05
+    """Standard deviation (m, per axis) of the survey positions as priors when ``ba_refine``
+    frees positions or poses."""
 
 
 @dataclass

@@ -39,11 +39,13 @@ def _crop_box(box, margin, w, h):
 
 
 def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, tracks_dir=None,
-                       read_codes_too: bool = True) -> dict:
+                       read_codes_too: bool | None = None) -> dict:
     from .tags import detect_tags, tag_pose
+    cfg = cfg or IdentifyConfig()
+    if read_codes_too is None:
+        read_codes_too = cfg.read_codes
     if read_codes_too:
         from .codes import read_codes
-    cfg = cfg or IdentifyConfig()
     ws = Path(workspace)
     survey = load_survey(ws, check_images=False)
     tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"

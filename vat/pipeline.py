@@ -60,7 +60,11 @@ def run(workspace, cfg: Config | None = None, log=print) -> dict:
         f"cameras {', '.join(survey.cameras)}")
     stamps = workspace / ".vat"
     report = {}
+    imported = workspace / "tracks" / "import.json"
     for stage in STAGES:
+        if imported.is_file() and stage.name in ("undistort", "detect", "track"):
+            report[stage.name] = "skipped: the tracks were imported (tracks/import.json)"
+            continue
         fn = stage_function(stage)
         if fn is None:
             report[stage.name] = "not available in this version"
@@ -76,6 +80,7 @@ def run(workspace, cfg: Config | None = None, log=print) -> dict:
             log(f"run: {stage.name}: already done, skipped")
             continue
         log(f"run: {stage.name} ...")
+        stamp.unlink(missing_ok=True)  # a stage killed from here on leaves no stamp behind
         t0 = time.time()
         if stage.config_section:
             fn(workspace, getattr(cfg, stage.config_section), log=log)
