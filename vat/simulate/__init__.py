@@ -192,10 +192,17 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
     try:
         if workers > 1 and len(tasks) > 1:
             ctx = mp.get_context("fork")
-            with ctx.Pool(workers) as pool:
+            pool = ctx.Pool(workers)
+            try:
                 for i, r in enumerate(pool.imap_unordered(_render_task, tasks, chunksize=1)):
                     results.append(r)
                     _progress(log, i + 1, len(tasks), t0)
+                pool.close()  # let the workers exit on their own: a SIGTERM makes glog dump stacks
+            except BaseException:
+                pool.terminate()
+                raise
+            finally:
+                pool.join()
         else:
             for i, task in enumerate(tasks):
                 results.append(_render_task(task))
