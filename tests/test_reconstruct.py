@@ -134,3 +134,96 @@ def test_strecha_fountain_full_resolution(tmp_path):
     import_strecha(FOUNTAIN, ws, log=lambda m: None)
     s = reconstruct(ws, log=lambda m: None)
     assert s["num_points3D"] > 4000 and s["mean_reprojection_error"] <= 1.0
+
+
+# ------------------------------------------------------------ BA options under noise
+
+NOISE = {"position_sigma": 0.02, "drift_per_m": 0.01, "yaw_drift_deg_per_m": 0.05,
+         "calib_focal_rel": 0.01, "calib_rot_deg": 0.5}
+
+
+@pytest.fixture(scope="module")
+def tiny_noisy(tmp_path_factory):
+    """The tiny survey with pose and calibration noise, reconstructed with the default
+    (structure-only) bundle adjustment."""
+    import yaml
+    from vat.simulate import simulate
+    d = tmp_path_factory.mktemp("recon_noisy")
+    doc = yaml.safe_load((ROOT / "configs" / "scenes" / "tiny.yaml").read_text())
+    doc["noise"] = NOISE
+    (d / "scene.yaml").write_text(yaml.safe_dump(doc))
+    ws = d / "tiny"
+    simulate(str(d / "scene.yaml"), str(ws), log=lambda m: None)
+    summary = reconstruct(ws, tracks_dir=ws / "truth" / "mot", log=lambda m: None)
+    return ws, summary
+
+
+def _poses(rec):
+    return {im.name: im.cam_from_world().matrix() for im in rec.images.values()}
+
+
+def _pose_change(rec, ref):
+    """Largest camera centre change (m) and rotation change (deg) between rec and ref poses."""
+    dc, dr = [], []
+    for name, T in _poses(rec).items():
+        R0, t0 = ref[name][:, :3], ref[name][:, 3]
+        dc.append(np.linalg.norm(-T[:, :3].T @ T[:, 3] + R0.T @ t0))
+        dr.append(np.degrees(np.arccos(np.clip((np.trace(T[:, :3] @ R0.T) - 1) / 2, -1, 1))))
+    return max(dc), max(dr)
+
+
+def test_structure_only_default_keeps_noisy_survey_poses(tiny_noisy):
+    import pycolmap
+    ws, summary = tiny_noisy
+    assert ReconstructConfig().ba_refine == "points"
+    assert summary["ba"]["refine"] == ["points"] and summary["config"]["ba_refine"] == "points"
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    survey = load_survey(ws)
+    by_name = {f.images[c]: (f, c) for f in survey.frames for c in f.images}
+    for im in rec.images.values():
+        f, c = by_name[im.name]
+        np.testing.assert_allclose(im.cam_from_world().matrix(), survey.cam_from_world(f, c)[:3, :], atol=1e-8)
+    for cam in rec.cameras.values():  # intrinsics untouched too (+0.5: COLMAP's pixel centres)
+        rc = survey.cameras[f"c{cam.camera_id - 1}"].camera
+        np.testing.assert_allclose(cam.params[:2], [rc.fx, rc.fy], rtol=1e-12)
+
+
+@pytest.mark.parametrize("refine", ["focal,extra", "rig", "positions", "poses"])
+def test_ba_refine_options_run_and_stay_sane(tiny_noisy, refine):
+    import pycolmap
+    from vat.reconstruct import DEFAULTS, bundle_adjust
+    ws, summary = tiny_noisy
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    before = _poses(rec)
+    f_before = {cid: np.array(c.params) for cid, c in rec.cameras.items()}
+    logs = []
+    out = bundle_adjust(rec, DEFAULTS, logs.append, refine=refine, prior_sigma_m=0.05)
+    assert out["refine"] == sorted(refine.split(","))
+    assert "accepted" in out and any(refine.split(",")[0] in m for m in logs)
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() <= 1.5
+    dc, dr = _pose_change(rec, before)
+    if refine in ("focal,extra", "positions"):
+        assert dr < 1e-4                      # rotations stay the survey's
+    if refine == "focal,extra":
+        assert dc < 1e-6
+        for cid, c in rec.cameras.items():    # focal lengths move by little (the noise is 1 %)
+            assert abs(c.params[0] / f_before[cid][0] - 1) < 0.05
+    assert dc < DEFAULTS["ba_max_position_change_m"] and dr < DEFAULTS["ba_max_rotation_change_deg"]
+    if refine in ("positions", "poses"):      # no flip: every camera's view direction stays put
+        for name, T in _poses(rec).items():
+            assert T[2, :3] @ before[name][2, :3] > np.cos(np.radians(5))
+
+
+def test_ba_refine_through_reconstruct_and_bad_value(tiny_noisy, tmp_path):
+    ws, _ = tiny_noisy
+    with pytest.raises(VatError, match="ba_refine"):
+        reconstruct(ws, ReconstructConfig(ba_refine="focal,wings"), tracks_dir=ws / "truth" / "mot",
+                    log=lambda m: None)
+    import shutil
+    ws2 = tmp_path / "tiny_refine"
+    shutil.copytree(ws / "survey", ws2 / "survey")
+    s = reconstruct(ws2, ReconstructConfig(ba_refine="focal,positions"), tracks_dir=ws / "truth" / "mot",
+                    log=lambda m: None)
+    assert s["ba"]["refine"] == ["focal", "positions"] and s["config"]["ba_refine"] == "focal,positions"
+    assert s["num_points3D"] > 200 and s["mean_reprojection_error"] <= 1.0

@@ -9,7 +9,10 @@ the workspace has ``truth/containers.json`` (a simulated survey) it also prints 
 distance of the points to the true container surfaces (all points and per track, whose
 MOT id is the container index), the points per container, and, for every occluder of
 type ``car`` in ``truth/scene.yaml``, how many points inside the car were assigned to a
-track.  ``--json PATH`` writes all of it.
+track.  When it has ``truth/frames.csv`` and ``truth/rig.yaml`` (a survey simulated with
+pose or calibration noise) it prints the model's camera pose error against the truth, next
+to the survey's own.  ``--ba-refine focal,extra`` etc. sets ``ReconstructConfig.ba_refine``
+(see docs/reconstruction.md).  ``--json PATH`` writes all of it.
 """
 from __future__ import annotations
 
@@ -89,6 +92,38 @@ def score_truth(ws: Path) -> dict:
     return out
 
 
+def _rot_deg(Ra, Rb):
+    return np.degrees(np.arccos(np.clip((np.trace(Ra @ Rb.T) - 1) / 2, -1, 1)))
+
+
+def score_poses(ws: Path) -> dict:
+    """Camera centre (m) and rotation (deg) errors of every image of ``sparse/`` and of the
+    survey against ``truth/frames.csv`` + ``truth/rig.yaml``; median and 90th percentile."""
+    import pycolmap
+    from vat.survey import load_frames, load_rig, load_survey
+    survey = load_survey(ws, check_images=False)
+    cams_t = load_rig(ws / "truth" / "rig.yaml")
+    frames_t = {f.index: f for f in load_frames(ws / "truth" / "frames.csv", cams_t, survey.root, check_images=False)}
+    by_name = {f.images[c]: (f, c) for f in survey.frames for c in f.images}
+    rec = pycolmap.Reconstruction(str(ws / "sparse"))
+    rows = {"model": ([], []), "survey": ([], [])}
+    for im in rec.images.values():
+        f, c = by_name[im.name]
+        f_t = frames_t[f.index]
+        Tt = np.linalg.inv(f_t.T_vision_body @ cams_t[c].T_body_camera)
+        Ts = survey.cam_from_world(f, c)
+        Tm = np.vstack([im.cam_from_world().matrix(), [0, 0, 0, 1]])
+        for key, T in (("model", Tm), ("survey", Ts)):
+            C, Ct = -T[:3, :3].T @ T[:3, 3], -Tt[:3, :3].T @ Tt[:3, 3]
+            rows[key][0].append(np.linalg.norm(C - Ct))
+            rows[key][1].append(_rot_deg(T[:3, :3], Tt[:3, :3]))
+    out = {}
+    for key, (dc, dr) in rows.items():
+        out[key] = {"centre_median_m": float(np.median(dc)), "centre_p90_m": float(np.percentile(dc, 90)),
+                    "rot_median_deg": float(np.median(dr)), "rot_p90_deg": float(np.percentile(dr, 90))}
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("workspace", nargs="?")
@@ -96,6 +131,8 @@ def main(argv=None):
     ap.add_argument("--strecha", nargs=2, metavar=("SCENE_DIR", "WORKSPACE"), help="import a Strecha set first")
     ap.add_argument("--scale", type=float, default=1.0, help="Strecha image scale")
     ap.add_argument("--min-angle", type=float, default=None, help="min triangulation angle, degrees")
+    ap.add_argument("--ba-refine", default=None, help="ReconstructConfig.ba_refine, e.g. focal,extra or positions")
+    ap.add_argument("--prior-sigma", type=float, default=None, help="ReconstructConfig.ba_prior_sigma_m")
     ap.add_argument("--set", action="append", default=[], help="reconstruct option key=value (see DEFAULTS)")
     ap.add_argument("--json", help="write the results here")
     a = ap.parse_args(argv)
@@ -112,6 +149,10 @@ def main(argv=None):
     cfg = ReconstructConfig()
     if a.min_angle is not None:
         cfg.min_tri_angle_deg = a.min_angle
+    if a.ba_refine is not None:
+        cfg.ba_refine = a.ba_refine
+    if a.prior_sigma is not None:
+        cfg.ba_prior_sigma_m = a.prior_sigma
     opts = {}
     for s in a.set:
         k, v = s.split("=", 1)
@@ -124,7 +165,7 @@ def main(argv=None):
     s = reconstruct(ws, cfg, tracks_dir=tracks, **opts)
     wall = time.perf_counter() - t
     res = {k: s[k] for k in ("num_images", "num_tracks", "num_features", "num_matches", "num_points3D",
-                             "mean_reprojection_error", "mean_track_length", "timings")}
+                             "mean_reprojection_error", "mean_track_length", "timings", "ba")}
     n_img_feat = s["num_images"]
     res["images_per_s_total"] = n_img_feat / wall
     res["images_per_s_features"] = n_img_feat / max(s["timings"]["features"], 1e-9)
@@ -142,6 +183,11 @@ def main(argv=None):
             print(f"  {k}: {v}")
         for car in tr["cars"]:
             print(f"  car at {car['center']}: {car['points_in_car_total']} points inside; assigned: {car['assigned']}")
+    if (ws / "truth" / "frames.csv").is_file() and (ws / "truth" / "rig.yaml").is_file():
+        res["poses"] = score_poses(ws)
+        print("== camera poses against truth (centre m, rotation deg)")
+        for k, v in res["poses"].items():
+            print(f"  {k}: {v}")
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
     return res
