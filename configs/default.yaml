@@ -7,6 +7,8 @@ detect:
   input_size: 640
   score_threshold: 0.3
   nms_iou: 0.5
+  container_class: -1
+  image: fisheye
 track:
   tracker: ego
   iou_min: 0.3

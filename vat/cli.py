@@ -69,6 +69,24 @@ def cmd_track(args):
     track_workspace(args.workspace, cfg, log=_log)
 
 
+def cmd_undistort(args):
+    from .undistort import undistort_workspace
+    undistort_workspace(args.workspace, _cfg(args).undistort, log=_log)
+
+
+def cmd_detect(args):
+    from .detect import detect_images, detect_workspace
+    cfg = _cfg(args)
+    if args.images:
+        if not args.out:
+            raise VatError("--out", "required with --images (where to write the COCO results JSON)")
+        detect_images(args.images, args.out, cfg.detect, log=_log)
+        return
+    if not args.workspace:
+        raise VatError("detect", "give a WORKSPACE, or --images DIR --out results.json")
+    detect_workspace(args.workspace, cfg.detect, log=_log, undistort_cfg=cfg.undistort)
+
+
 def cmd_identify(args):
     from .identify import identify_workspace
     identify_workspace(args.workspace, _cfg(args).identify, log=_log, tracks_dir=args.tracks,
@@ -147,7 +165,12 @@ def cmd_evaluate(args):
     if not args.workspace:
         raise VatError("evaluate", "give a WORKSPACE (or --mot-gt GT.txt --mot-res RES.txt)")
     from .evaluate import evaluate_tracks, evaluate_workspace
-    if args.tracks:
+    if args.detections:
+        from .evaluate_detections import evaluate_detections, format_tables
+        res = evaluate_detections(args.workspace)
+        from .evaluate_detections import rows_of
+        _log(format_tables(rows_of(Path(args.workspace).name, res)))
+    elif args.tracks:
         evaluate_tracks(args.workspace, log=_log)
     else:
         evaluate_workspace(args.workspace, _cfg(args).evaluate, log=_log)
@@ -193,6 +216,18 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("run", parents=[common], help="run all available stages in order, resuming finished work")
     s.add_argument("workspace")
     s.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("undistort", parents=[common], help="stage 1: fisheye -> pinhole images (cv2.fisheye maps)")
+    s.add_argument("workspace")
+    s.set_defaults(func=cmd_undistort)
+
+    s = sub.add_parser("detect", parents=[common], help="stage 2: containers detected by the ONNX model",
+                       description="Detect containers in a workspace's images (detections/cN.json, COCO results) "
+                                   "or in a folder of plain images (--images DIR --out results.json).")
+    s.add_argument("workspace", nargs="?")
+    s.add_argument("--images", metavar="DIR")
+    s.add_argument("--out", metavar="JSON")
+    s.set_defaults(func=cmd_detect)
 
     s = sub.add_parser("track", parents=[common], help="stage 3: per-camera SORT / ego-motion tracking",
                        description="Track a workspace's detections per camera (tracker: ego by default, "
@@ -272,6 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "--tracks for MOT metrics per camera; --mot-gt/--mot-res for two MOT files.")
     s.add_argument("workspace", nargs="?")
     s.add_argument("--tracks", action="store_true", help="score WORKSPACE/tracks against truth/mot")
+    s.add_argument("--detections", action="store_true", help="COCO AP of WORKSPACE/detections against truth/boxes.json")
     s.add_argument("--mot-gt", metavar="GT.txt")
     s.add_argument("--mot-res", metavar="RES.txt")
     s.set_defaults(func=cmd_evaluate)

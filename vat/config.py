@@ -29,6 +29,12 @@ class DetectConfig:
     score_threshold: float = 0.30
     """Thesis: detections with score >= 0.30 are kept."""
     nms_iou: float = 0.5
+    container_class: int = -1
+    """For a model trained elsewhere (e.g. a YOLO export): the class index that means
+    container; -1 reads it from the model's metadata or class names."""
+    image: str = "fisheye"
+    """Run the detector on the raw ``fisheye`` image (measured better, docs/detection.md) or
+    the ``undistorted`` one (the thesis' way)."""
 
 
 @dataclass
