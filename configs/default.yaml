@@ -33,7 +33,6 @@ model:
   sphere_min_inliers: 20
   merge_overlap: 0.2
   cuboid_min_points: 20
-  cuboid_min_height: 1.9
   cuboid_max_residual: 0.15
 evaluate:
   match_gate_m: 1.5

@@ -92,10 +92,6 @@ class ModelConfig:
     cuboid_min_points: int = 20
     """Points a cuboid needs (the thesis' minimum of 20 inliers for a sphere); smaller
     track clouds join the container whose footprint holds them."""
-    cuboid_min_height: float = 1.9
-    """A container's points reach its top (2.59 m or 2.90 m): a cloud whose highest points
-    (98th percentile) stay below this (m above the ground) is a car, a pallet or other
-    low clutter, not a container (three quarters of the 2.59 m standard height)."""
     cuboid_max_residual: float = 0.15
     """Median distance (m) of the points to the fitted box's surface above which the fit
     is rejected as not a container."""

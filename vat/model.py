@@ -545,8 +545,6 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         parts = split_objects(xyz)
         if not parts or len(parts[0]) < cfg.cuboid_min_points:
             return None, None  # a few stray points that no container explains
-        if np.percentile(parts[0][:, 2] - ground_z, 98) < cfg.cuboid_min_height:
-            return None, None  # too low for a container: an occluder or clutter
         fit = fit_cuboid(parts[0], [o for i in g for o in tracks[i].observations], ground_z)
         if fit is None or fit.residual_m > cfg.cuboid_max_residual:
             return None, None
