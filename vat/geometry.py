@@ -139,6 +139,16 @@ def cam_from_world(T_vision_body, T_body_camera) -> np.ndarray:
 # ---------------------------------------------------------------------- fisheye model
 
 
+def pixel_rays(camera, step: int = 1) -> np.ndarray:
+    """Unit rays (H/step, W/step, 3) through the pixel centres of any camera model with an
+    ``unproject``, as float32."""
+    us = np.arange(0, camera.width, step, dtype=float) + 0.5 * step - 0.5
+    vs = np.arange(0, camera.height, step, dtype=float) + 0.5 * step - 0.5
+    U, V = np.meshgrid(us, vs)
+    rays = camera.unproject(np.stack([U.ravel(), V.ravel()], axis=1))
+    return rays.reshape(len(vs), len(us), 3).astype(np.float32)
+
+
 @lru_cache(maxsize=256)
 def _max_theta(k1, k2, k3, k4) -> float:
     th = np.linspace(0, np.pi * 0.999, 4000)
@@ -227,11 +237,7 @@ class FisheyeCamera:
 
     def pixel_rays(self, step: int = 1) -> np.ndarray:
         """Unit rays (H/step, W/step, 3) through pixel centres, as float32."""
-        us = np.arange(0, self.width, step, dtype=float) + 0.5 * step - 0.5
-        vs = np.arange(0, self.height, step, dtype=float) + 0.5 * step - 0.5
-        U, V = np.meshgrid(us, vs)
-        rays = self.unproject(np.stack([U.ravel(), V.ravel()], axis=1))
-        return rays.reshape(len(vs), len(us), 3).astype(np.float32)
+        return pixel_rays(self, step)
 
     def scaled(self, factor: float) -> "FisheyeCamera":
         """The same lens at another image resolution (pixel centres kept consistent)."""
@@ -327,11 +333,7 @@ class PinholeCamera:
 
     def pixel_rays(self, step: int = 1) -> np.ndarray:
         """Unit rays (H/step, W/step, 3) through pixel centres, as float32."""
-        us = np.arange(0, self.width, step, dtype=float) + 0.5 * step - 0.5
-        vs = np.arange(0, self.height, step, dtype=float) + 0.5 * step - 0.5
-        U, V = np.meshgrid(us, vs)
-        rays = self.unproject(np.stack([U.ravel(), V.ravel()], axis=1))
-        return rays.reshape(len(vs), len(us), 3).astype(np.float32)
+        return pixel_rays(self, step)
 
     def scaled(self, factor: float) -> "PinholeCamera":
         """The same camera at another image resolution (pixel centres kept consistent)."""
