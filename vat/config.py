@@ -10,6 +10,7 @@ from pathlib import Path
 import yaml
 
 from .errors import VatError
+from .io import read_yaml
 
 
 @dataclass
@@ -146,10 +147,7 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
             p = Path(__file__).resolve().parent.parent / "configs" / f"{preset}.yaml"
         if not p.is_file():
             raise VatError(preset, "config preset not found (give a YAML path or a name in configs/)")
-        try:
-            doc = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise VatError(p, f"not valid YAML ({str(e).splitlines()[0]})") from None
+        doc = read_yaml(p, "config preset") or {}
         for sec, vals in doc.items():
             if not hasattr(cfg, sec):
                 raise VatError(p, f"unknown config section '{sec}'")

@@ -25,7 +25,6 @@ is the localization and the others are duplicates.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +32,7 @@ import numpy as np
 from .config import EvaluateConfig
 from .errors import VatError
 from .geometry import heading_error_deg
-from .io import write_json
+from .io import read_json, write_json
 
 THESIS_TABLE_4_3 = {
     # weather: (LA, LAGT, IDA, DM) with generated SORT tracks (GTT = no)
@@ -42,17 +41,8 @@ THESIS_TABLE_4_3 = {
 }
 
 
-def _load_json(path: Path, what: str):
-    if not path.is_file():
-        raise VatError(path, f"{what} not found")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise VatError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
-
-
 def load_inventory(path) -> list[dict]:
-    doc = _load_json(Path(path), "inventory")
+    doc = read_json(Path(path), "inventory")
     items = doc.get("containers") if isinstance(doc, dict) else None
     if not isinstance(items, list):
         raise VatError(path, "field 'containers' must be a list")
@@ -184,8 +174,8 @@ def load_truth(workspace) -> tuple[list[dict], list[dict], str | None]:
     truth = Path(workspace) / "truth"
     if not truth.is_dir():
         raise VatError(truth, "no ground truth in this workspace (simulated surveys have one)")
-    containers = _load_json(truth / "containers.json", "truth containers")["containers"]
-    tags = _load_json(truth / "tags.json", "truth tags").get("tags", []) if (truth / "tags.json").is_file() else []
+    containers = read_json(truth / "containers.json", "truth containers")["containers"]
+    tags = read_json(truth / "tags.json", "truth tags").get("tags", []) if (truth / "tags.json").is_file() else []
     weather = None
     scene = truth / "scene.yaml"
     if scene.is_file():

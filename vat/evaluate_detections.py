@@ -25,6 +25,7 @@ import numpy as np
 
 from .config import DetectConfig, UndistortConfig
 from .errors import VatError
+from .io import read_json
 from .survey import CAMERA_NAMES
 
 METRICS = ("AP", "AP50", "AP75", "APs", "APm", "APl", "AR1", "AR10", "AR", "ARs", "ARm", "ARl")
@@ -73,15 +74,6 @@ def coco_scores(truth: dict, dets: list, img_ids=None) -> dict:
     return {k: (None if v < 0 else round(float(v), 4)) for k, v in zip(METRICS, ev.stats)}
 
 
-def _load_json(path: Path, what: str):
-    if not path.is_file():
-        raise VatError(path, f"not found ({what})")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise VatError(path, f"not valid JSON ({e.msg}, line {e.lineno})") from None
-
-
 def load_detections(workspace) -> list[dict]:
     """All ``WORKSPACE/detections/cN.json`` results in one list."""
     d = Path(workspace) / "detections"
@@ -90,7 +82,7 @@ def load_detections(workspace) -> list[dict]:
         raise VatError(d, "no detections (run `vat detect WORKSPACE` first)")
     out = []
     for f in files:
-        rows = _load_json(f, "detections")
+        rows = read_json(f, "detections")
         if not isinstance(rows, list):
             raise VatError(f, "must be a COCO results list")
         for i, r in enumerate(rows):
@@ -133,7 +125,7 @@ def evaluate_detections(workspace, coords: str = "fisheye", undistort_cfg: Undis
     APl, AR1, AR10, AR, ARs, ARm, ARl}, "per_camera": {cam: {...}}, "images", "truth_boxes",
     "detections", "coords"}`` (a metric is None where the truth has no such box)."""
     workspace = Path(workspace)
-    truth = _load_json(workspace / "truth" / "boxes.json", "truth boxes, COCO")
+    truth = read_json(workspace / "truth" / "boxes.json", "truth boxes, COCO")
     if not isinstance(truth, dict) or "images" not in truth or "annotations" not in truth:
         raise VatError(workspace / "truth" / "boxes.json", "not a COCO file (needs images and annotations)")
     dets = load_detections(workspace)
@@ -174,7 +166,7 @@ def photo_truth(photos_dir, names=None) -> dict:
         if img is None:
             raise VatError(p, "cannot be read as an image")
         images.append({"id": i + 1, "file_name": p.name, "width": img.shape[1], "height": img.shape[0]})
-        lab = _load_json(p.parent / f"{p.stem}__labels.json", "labels")
+        lab = read_json(p.parent / f"{p.stem}__labels.json", "labels")
         for obj in lab.get("labels", []):
             if obj.get("label_type") != "box" or obj.get("label_class") != "container":
                 continue
@@ -203,7 +195,7 @@ def evaluate_photos(photos_dir, detections=None, cfg: DetectConfig | None = None
             detect_images(photos_dir, out, cfg, log=log or (lambda *a: None), names=[im["file_name"] for im in truth["images"]])
             detections = json.loads(out.read_text())
     elif not isinstance(detections, list):
-        detections = _load_json(Path(detections), "detections")
+        detections = read_json(Path(detections), "detections")
     id_of = {im["file_name"]: im["id"] for im in truth["images"]}
     dets = [dict(d, image_id=id_of[d["file_name"]]) for d in detections if d.get("file_name") in id_of]
     return {"overall": coco_scores(truth, dets), "images": len(truth["images"]), "truth_boxes": len(truth["annotations"]),

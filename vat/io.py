@@ -9,6 +9,8 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+from .errors import VatError
+
 
 @contextmanager
 def atomic_path(path):
@@ -45,6 +47,29 @@ def atomic_dir(path):
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
+
+
+def read_json(path, what: str):
+    """Parse a JSON file; VatError naming the file when it is missing or malformed."""
+    path = Path(path)
+    if not path.is_file():
+        raise VatError(path, f"{what} not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise VatError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+
+
+def read_yaml(path, what: str):
+    """Parse a YAML file; VatError naming the file when it is missing or malformed."""
+    import yaml
+    path = Path(path)
+    if not path.is_file():
+        raise VatError(path, f"{what} not found")
+    try:
+        return yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise VatError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
 
 
 def write_text(path, text: str) -> None:

@@ -41,7 +41,7 @@ import yaml
 
 from .errors import VatError
 from .geometry import FisheyeCamera, PinholeCamera, T_from_quat_t, camera_model_name, invert_T, quat_t_from_T
-from .io import atomic_path
+from .io import atomic_path, read_yaml
 
 CAMERA_NAMES = ("c0", "c1", "c2", "c3", "c4")
 FRAME_COLUMNS = ("frame", "timestamp", "qw", "qx", "qy", "qz", "tx", "ty", "tz")
@@ -138,12 +138,7 @@ def _check_quat(where, q):
 
 def load_rig(path) -> dict[str, RigCamera]:
     path = Path(path)
-    if not path.is_file():
-        raise VatError(path, "rig file not found")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise VatError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    doc = read_yaml(path, "rig file")
     if not isinstance(doc, dict) or not isinstance(doc.get("cameras"), list) or not doc["cameras"]:
         raise VatError(path, "field 'cameras' must be a non-empty list")
     cams: dict[str, RigCamera] = {}

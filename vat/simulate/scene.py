@@ -49,10 +49,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from .. import iso6346
 from ..errors import VatError
+from ..io import read_yaml
 
 # ISO 668 external sizes (length, width, height), metres.
 CONTAINER_SIZES = {
@@ -225,12 +225,7 @@ def load_scene(path) -> Scene:
 
 def load_scene_doc(path) -> dict:
     path = Path(path)
-    if not path.is_file():
-        raise VatError(path, "scene file not found")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise VatError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    doc = read_yaml(path, "scene file")
     if not isinstance(doc, dict):
         raise VatError(path, "a scene must be a YAML mapping")
     if "base" in doc:
