@@ -37,3 +37,45 @@ def test_tag_identified_and_placed_in_vision(ws):
     assert doc["tag_size"] == 0.167 and doc["detections"]
     codes = [c["code"] for c in out["codes"] if c["code"]]
     assert codes and set(codes) == {"MSKU9070323"}
+
+
+def test_ocr_stops_early_on_two_agreeing_or_two_empty_readings(monkeypatch):
+    """Each track's boxes are read biggest first; two agreeing codes, or two boxes with
+    nothing legible, end a track's reading; a disagreement reads up to four."""
+    import vat.codes
+    import vat.identify as ident
+    from vat.config import IdentifyConfig
+    script = {"agree": ["MSKU9070323", "MSKU9070323", "X", "X"], "empty": [None, None, "X", "X"],
+              "differ": ["MSKU9070323", "CSQU3054383", "MSKU9070323", None],
+              "one": [None, "MSKU9070323", None, None]}
+    calls = []
+
+    def fake_read(img, roi):
+        name, k = roi.key  # which track's k-th biggest box is read
+        calls.append(name)
+        code = script[name][k]
+        return [{"code": code, "confidence": 0.9}] if code else []
+
+    class Frame:
+        def __init__(self, i):
+            self.index = i
+
+    class Image:
+        shape = (100, 100, 3)
+
+    areas = {name: [(100.0 - k, k, "c0", _Box(name, k)) for k in range(5)] for name in script}
+    frames = {k: Frame(k) for k in range(5)}
+    monkeypatch.setattr(ident, "_crop_box", lambda box, m, w, h: box)
+    monkeypatch.setattr(ident, "read_image", lambda survey, frame, cam: Image())
+    monkeypatch.setattr(vat.codes, "read_codes", fake_read)
+    readings = ident._read_track_codes(None, frames, areas, IdentifyConfig(), log=lambda *a: None)
+    assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 2, "differ": 4, "one": 4}
+    assert [len(readings[name]) for name in script] == [2, 2, 4, 4]
+
+
+class _Box(tuple):
+    """A track box that remembers whose k-th biggest box it is."""
+    def __new__(cls, name, k):
+        b = super().__new__(cls, (0, 0, 50, 50))
+        b.key = (name, k)
+        return b

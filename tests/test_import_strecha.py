@@ -37,6 +37,7 @@ def test_import_writes_a_pinhole_survey_with_true_poses(tmp_path):
     cam = survey.cameras["c0"].camera
     assert isinstance(cam, PinholeCamera) and cam.params == [100, 101, 47.5, 31.5]
     np.testing.assert_allclose(survey.cameras["c0"].T_body_camera, np.eye(4))
+    assert survey.pose_sigma_m == 0.0  # ground-truth poses: declared exact
     for f, (R, t) in zip(survey.frames, poses):
         np.testing.assert_allclose(f.T_vision_body[:3, :3], R, atol=1e-9)
         np.testing.assert_allclose(f.T_vision_body[:3, 3], t, atol=1e-9)

@@ -90,6 +90,45 @@ def test_tight_row_is_not_merged_and_one_container_seen_twice_is():
     assert merged["tracks"] == ["c0:9", "c1:1"] and merged["cameras"] == ["c0", "c1"]
 
 
+def test_neighbour_strips_from_enlarged_boxes_do_not_merge_a_tight_row():
+    """Features come from slightly enlarged boxes, so each track's cloud also holds a strip
+    of its neighbours' door ends 0.25 m away: one long wall of door ends.  Points outside
+    the track's own boxes are dropped, and each door end stays one container."""
+    from vat.model import inside_track_boxes
+    rng = np.random.default_rng(4)
+    L, W, H = SIZE_CLASSES["20ft"]
+    xs = [2.0 + k * (W + 0.25) for k in range(4)]
+    tracks = [track(rng, f"c1:{k}", (x, 7.03), np.pi / 2, "20ft", "c1", xs=np.arange(-6, 12, 0.6))
+              for k, x in enumerate(xs)]
+    door_y = 7.03 - L / 2
+    for k, t in enumerate(tracks):
+        # in a tight row only the door end is visible: the track boxes are its image
+        door = box_corners([xs[k], door_y, 0], (0.01, W, H), np.pi / 2)
+        for ob in t.observations:
+            ob.box = _projected_box(ob, door)
+        t.observations = [ob for ob in t.observations if ob.box is not None]
+        t.xyz = np.c_[rng.uniform(xs[k] - W / 2, xs[k] + W / 2, 300), np.full(300, door_y),
+                      rng.uniform(0.2, H - 0.1, 300)] + rng.normal(0, 0.02, (300, 3))
+        t.point_ids = rng.integers(10 ** 6, 10 ** 7, 300)
+        strips = []
+        for nb in (k - 1, k + 1):
+            if 0 <= nb < len(xs):
+                edge = xs[nb] + (W / 2 - 0.7 if nb < k else -W / 2)
+                strips.append(np.c_[rng.uniform(edge, edge + 0.7, 120), np.full(120, door_y), rng.uniform(0.2, H - 0.1, 120)])
+        strip = np.concatenate(strips)
+        keep = inside_track_boxes(strip, t.observations)
+        assert keep.mean() < 0.1  # the neighbours' points lie outside this track's boxes
+        assert inside_track_boxes(t.xyz, t.observations).mean() > 0.9
+        t.xyz = np.concatenate([t.xyz, strip])
+        t.point_ids = np.r_[t.point_ids, rng.integers(10 ** 8, 10 ** 9, len(strip))]
+    models = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None)
+    print([(m["center"], m["size_class"], m["heading_deg"], m["tracks"]) for m in models])
+    assert len(models) == 4
+    for m, x in zip(sorted(models, key=lambda m: m["center"][0]), xs):
+        assert abs(m["center"][0] - x) < 0.15 and m["size_class"] == "20ft"
+        assert heading_error_deg(np.radians(m["heading_deg"]), np.pi / 2) < 2.0
+
+
 def test_different_identities_are_never_merged():
     rng = np.random.default_rng(4)
     a = track(rng, "c1:1", (5.0, 5.8), 0.0, "20ft", "c1")

@@ -35,6 +35,27 @@ def test_box_surface_distance():
     np.testing.assert_allclose(d, [1.0, 0.5, 0.0, 1.0, 0.0, np.sqrt(3)], atol=1e-12)
 
 
+def test_occluder_votes_hit_what_stands_in_front_of_the_dominant_face():
+    """A container's long wall (y = 10) and its end face (x = 3, behind the wall's plane as
+    seen from the cameras), a car in front of the wall and ground before it: in every image
+    the car and the ground are voted occluders, both faces of the container never."""
+    from vat.reconstruct import _occluder_votes
+    rng = np.random.default_rng(3)
+    wall = np.c_[rng.uniform(-3, 3, 200), np.full(200, 10.0), rng.uniform(0.2, 2.6, 200)]
+    end = np.c_[np.full(40, 3.0), rng.uniform(10.2, 12.0, 40), rng.uniform(0.2, 2.6, 40)]
+    car = np.c_[rng.uniform(-1.5, 0.5, 40), np.full(40, 7.5), rng.uniform(0.3, 1.4, 40)]
+    ground = np.c_[rng.uniform(-3, 3, 20), rng.uniform(8.0, 9.5, 20), np.zeros(20)]
+    X = np.vstack([wall, end, car, ground])
+    kind = ["wall"] * 200 + ["end"] * 40 + ["car"] * 40 + ["ground"] * 20
+    centres = [np.array([x, 0.0, 0.7]) for x in (-2.0, 0.0, 2.0)]
+    rows = {li: [(i, 0.0, 0.0, float(np.linalg.norm(X[i] - c)), X[i]) for i in range(len(X))]
+            for li, c in enumerate(centres)}
+    votes, seen = _occluder_votes(rows, None, centres)
+    for i, k in enumerate(kind):
+        assert seen[i] == 3
+        assert (votes.get(i, 0) == 3) if k in ("car", "ground") else (votes.get(i, 0) == 0), (i, k)
+
+
 def test_sparse_model_opens_with_rig_and_survey_poses(tiny):
     import pycolmap
     ws, summary, _ = tiny

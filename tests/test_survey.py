@@ -135,6 +135,24 @@ def test_bad_camera_rotation(ws):
     expect_error(ws, "camera c0", "T_body_camera.rotation", "not a rotation")
 
 
+def test_pose_sigma_declared_absent_and_bad(ws):
+    from vat.config import ReconstructConfig
+    from vat.reconstruct import AUTO_REFINE, resolve_ba_refine
+    s = load_survey(ws)
+    assert s.pose_sigma_m is None  # a robot survey: odometry, so auto refines
+    assert resolve_ba_refine(ReconstructConfig(ba_refine="auto"), s) == (AUTO_REFINE, ReconstructConfig().ba_prior_sigma_m)
+    edit_rig(ws, lambda d: d.__setitem__("pose_sigma_m", 0))
+    s = load_survey(ws)
+    assert s.pose_sigma_m == 0.0  # exact poses: auto keeps everything fixed
+    assert resolve_ba_refine(ReconstructConfig(ba_refine="auto"), s) == ("points", ReconstructConfig().ba_prior_sigma_m)
+    edit_rig(ws, lambda d: d.__setitem__("pose_sigma_m", 0.2))
+    assert resolve_ba_refine(ReconstructConfig(ba_refine="auto"), load_survey(ws)) == (AUTO_REFINE, 0.2)
+    assert resolve_ba_refine(ReconstructConfig(ba_refine="rig"), load_survey(ws)) == ("rig", 0.2)
+    for bad in (-0.1, "loose", True):
+        edit_rig(ws, lambda d: d.__setitem__("pose_sigma_m", bad))
+        expect_error(ws, "rig.yaml", "pose_sigma_m", ">= 0")
+
+
 def test_empty_survey(ws):
     p = ws / "survey" / "frames.csv"
     p.write_text(p.read_text().splitlines()[0] + "\n")

@@ -56,13 +56,23 @@ def score_truth(ws: Path) -> dict:
                              "p90_m": float(np.percentile(dmin, 90)),
                              "within_5cm": float(np.mean(dmin < 0.05)), "within_25cm": float(np.mean(dmin < 0.25))}
     by_index = {c["index"]: c for c in truth}
+    # `vat track --import` renumbers the truth tracks (ids unique across cameras); its
+    # import.json maps them back to the truth MOT ids, i.e. the container indices
+    back = {}
+    imp = ws / "tracks" / "import.json"
+    if imp.is_file():
+        for cam, d in json.loads(imp.read_text()).get("cameras", {}).items():
+            back.update({(cam, int(new)): int(old) for old, new in d.get("ids", {}).items()})
+
+    def container_of(stem):
+        cam, tid = stem.split("_")
+        return by_index.get(back.get((cam, int(tid)), int(tid)))
     per_track, per_container = {}, defaultdict(int)
     all_track_points = {}
     for f in sorted((ws / "clouds").glob("c*_*.ply")):
-        cam, tid = f.stem.split("_")
         cl = read_cloud_ply(f)
         all_track_points[f.stem] = cl
-        c = by_index.get(int(tid))
+        c = container_of(f.stem)
         if c is None or not len(cl["xyz"]):
             per_track[f.stem] = {"n": int(len(cl["xyz"])), "container": None}
             continue
@@ -84,7 +94,7 @@ def score_truth(ws: Path) -> dict:
             for name, cl in all_track_points.items():
                 n = int(_inside(cl["xyz"], corners).sum()) if len(cl["xyz"]) else 0
                 if n:
-                    c = by_index.get(int(name.split("_")[1]))
+                    c = container_of(name)
                     rec_in[name] = {"points_in_car": n, "container": c["id"] if c else None}
             cars.append({"center": o["center"], "assigned": rec_in,
                          "points_in_car_total": int(_inside(X, corners).sum()) if len(X) else 0})

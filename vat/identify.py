@@ -38,14 +38,47 @@ def _crop_box(box, margin, w, h):
             int(min(w, np.ceil(x2 + mw))), int(min(h, np.ceil(y2 + mh))))
 
 
+def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
+    """OCR of each track's largest boxes (at most ``OCR_FRAMES_PER_TRACK``), biggest first,
+    in rounds over all tracks.  A track stops after two boxes when they agree on a code
+    (firm: a code read in two frames) or when both read nothing (its largest views show no
+    legible code); otherwise it goes on to its third and fourth box."""
+    from .codes import read_codes
+    todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]]
+            for name, lst in areas.items()}
+    readings: dict[str, list] = defaultdict(list)
+    t0, n_read = time.time(), 0
+    for rnd in range(OCR_FRAMES_PER_TRACK):
+        jobs = []
+        for name, boxes in todo.items():
+            if rnd >= len(boxes):
+                continue
+            if rnd == 2:
+                codes = [{r["code"] for r in rs} for rs in readings[name]]
+                if not codes[0] and not codes[1] or codes[0] & codes[1]:
+                    continue
+            elif rnd > 2 and name not in active:
+                continue
+            jobs.append((boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2]))
+        if rnd == 2:
+            active = {j[2] for j in jobs}
+        img_key, img = None, None
+        for fi, cam, name, box in sorted(jobs, key=lambda j: (j[0], j[1])):
+            if img_key != (fi, cam):
+                img_key, img = (fi, cam), read_image(survey, frames[fi], cam)
+            h, w = img.shape[:2]
+            readings[name].append(read_codes(img, roi=_crop_box(box, cfg.box_margin, w, h)))
+            n_read += 1
+    log(f"identify: OCR read {n_read} track boxes of {len(todo)} tracks in {time.time() - t0:.0f} s")
+    return readings
+
+
 def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, tracks_dir=None,
                        read_codes_too: bool | None = None) -> dict:
     from .tags import detect_tags, tag_pose
     cfg = cfg or IdentifyConfig()
     if read_codes_too is None:
         read_codes_too = cfg.read_codes
-    if read_codes_too:
-        from .codes import read_codes
     ws = Path(workspace)
     survey = load_survey(ws, check_images=False)
     tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"
@@ -63,13 +96,7 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
                 box = (row[2], row[3], row[2] + row[4], row[3] + row[5])
                 by_image[(fi, cam)].append((f"{cam}:{tid}", box))
                 areas[f"{cam}:{tid}"].append((row[4] * row[5], fi, cam, box))
-    ocr_jobs = set()
-    if read_codes_too:
-        for name, lst in areas.items():
-            for _, fi, cam, box in sorted(lst, reverse=True)[:OCR_FRAMES_PER_TRACK]:
-                ocr_jobs.add((fi, cam, name))
     detections = []
-    readings = defaultdict(list)
     t0 = time.time()
     n_crops = 0
     keys = sorted(by_image)
@@ -96,11 +123,10 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
                                    "reprojection_error_px": round(err, 3),
                                    "distance_m": round(float(np.linalg.norm(T_camera_tag[:3, 3])), 3),
                                    "position": T_vision_tag[:3, 3].round(4).tolist()})
-            if (fi, cam, name) in ocr_jobs:
-                readings[name].append(read_codes(img, roi=(x0, y0, x1, y1)))
         if (k + 1) % max(1, len(keys) // 10) == 0 or k + 1 == len(keys):
             log(f"identify: {k + 1}/{len(keys)} images, {n_crops} track boxes searched, {len(detections)} tag "
                 f"detections, {time.time() - t0:.0f} s")
+    readings = _read_track_codes(survey, frames, areas, cfg, log) if read_codes_too else {}
     tracks = []
     by_track = defaultdict(list)
     for d in detections:

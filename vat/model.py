@@ -90,6 +90,28 @@ def clean_points(xyz: np.ndarray, ground_z: float, max_height: float = 3.3) -> n
     return xyz
 
 
+def inside_track_boxes(xyz: np.ndarray, observations: list, min_share: float = 0.5, max_obs: int = 24) -> np.ndarray:
+    """Mask of the points that project inside the track's own boxes in at least
+    ``min_share`` of the track's frames where they fall in the image.  Features are taken
+    from slightly enlarged boxes, so a track's cloud also holds a strip of whatever stands
+    next to its container (the neighbour 0.25 m away in a tight row); those points lie
+    outside the box in nearly every frame."""
+    from .geometry import transform_points
+    if not len(xyz) or not observations:
+        return np.ones(len(xyz), bool)
+    obs = observations[:: max(1, len(observations) // max_obs)]
+    inside = np.zeros(len(xyz), int)
+    seen = np.zeros(len(xyz), int)
+    for ob in obs:
+        uv, valid = ob.camera.project(transform_points(ob.cam_from_world, xyz))
+        in_img = valid & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < ob.camera.width) & (uv[:, 1] < ob.camera.height)
+        x1, y1, x2, y2 = ob.box
+        inb = in_img & (uv[:, 0] >= x1) & (uv[:, 0] <= x2) & (uv[:, 1] >= y1) & (uv[:, 1] <= y2)
+        seen += in_img
+        inside += inb
+    return (seen == 0) | (inside >= min_share * seen)
+
+
 def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> list[np.ndarray]:
     """DBSCAN clusters (Open3D) of a cloud that may hold more than one object, largest first."""
     import open3d as o3d
@@ -147,6 +169,23 @@ def _surface_distance(xyz, centre_xy, yaw, L, W, H, ground_z):
     dist = np.where(in_fp, np.minimum(wall, roof), wall)
     above = np.maximum(z - H, 0)
     return np.sqrt(dist ** 2 + np.where(in_fp, 0, above ** 2))
+
+
+def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
+    """Points on a wall of the box that faces away from every camera (``eye_xy``, (K, 2):
+    where the track was seen from): the box would hide them.  This is what tells a box
+    standing behind a seen face from one standing in front of it, on the cameras' side."""
+    L, W, _ = size
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = xyz[:, :2] - centre_xy
+    u = c * d[:, 0] + s * d[:, 1]
+    v = -s * d[:, 0] + c * d[:, 1]
+    e = np.atleast_2d(np.asarray(eye_xy, float)) - centre_xy
+    eu, ev = c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1]
+    on_u = (np.abs(u) - L / 2) > (np.abs(v) - W / 2)  # nearest wall: an end (+-u) or a side (+-v)
+    nu, nv = np.where(on_u, np.sign(u), 0.0), np.where(on_u, 0.0, np.sign(v))
+    to_eye = nu[:, None] * (eu[None] - u[:, None]) + nv[:, None] * (ev[None] - v[:, None])
+    return np.all(to_eye < 0, axis=1)
 
 
 def _edge_weights(n=7):
@@ -238,9 +277,14 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     # A box per frame is plenty, and each costs a projection.
     obs = observations[:: max(1, len(observations) // 12)]
 
+    # where the track was seen from: a point can only lie on a wall that faces a camera
+    eye = np.array([o.centre[:2] for o in obs]) if obs else None
+
     def point_cost(centre, yaw, size):
-        d = _surface_distance(xyz, centre, yaw, *size, ground_z)
-        return float(np.mean(np.minimum(d, 0.5))) / 0.1
+        d = np.minimum(_surface_distance(xyz, centre, yaw, *size, ground_z), 0.5)
+        if eye is not None:
+            d = np.where(_seen_through(xyz, eye, centre, yaw, size), 0.5, d)
+        return float(np.mean(d)) / 0.1
 
     def total(centre, yaw, size):
         return point_cost(centre, yaw, size) + box_weight * _box_cost(obs, centre, yaw, size, ground_z)
@@ -258,7 +302,13 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
                     centre = np.array([c * cu - s * cv, s * cu + c * cv])
                     ranked.append((point_cost(centre, yaw, size), centre, yaw))
         ranked.sort(key=lambda t: t[0])
-        shortlist += [(total(ctr, yaw, size), ctr, yaw, size_class) for _, ctr, yaw in ranked[:4]]
+        picked = ranked[:4]
+        # one visible face fits the points as well as a long side as it does as an end (a
+        # door end seen head-on): the other axis assignment's best always gets a say, and
+        # the projection against the track boxes tells them apart
+        if len({round(float(y), 6) for _, _, y in picked}) == 1:
+            picked += [next(r for r in ranked if abs(r[2] - picked[0][2]) > 1e-6)]
+        shortlist += [(total(ctr, yaw, size), ctr, yaw, size_class) for _, ctr, yaw in picked]
     _, centre, yaw, size_class = min(shortlist, key=lambda t: t[0])
     size = SIZE_CLASSES[size_class]
     c, s = np.cos(yaw), np.sin(yaw)
@@ -388,14 +438,15 @@ def merge_spheres(clouds: list[np.ndarray], cfg: ModelConfig) -> list[tuple[Sphe
 # ------------------------------------------------------------------- merging cuboids
 
 
-def _footprint_iou(a: Cuboid, b: Cuboid) -> float:
-    """IoU of two footprints by sampling (exact enough for a merge decision)."""
+def _footprint_iou(a: Cuboid, b: Cuboid, of_smaller: bool = False) -> float:
+    """IoU of two footprints by sampling (exact enough for a merge decision); with
+    ``of_smaller`` the intersection over the smaller footprint instead."""
     lo = np.minimum(a.footprint().min(axis=0), b.footprint().min(axis=0))
     hi = np.maximum(a.footprint().max(axis=0), b.footprint().max(axis=0))
     g = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.1), np.arange(lo[1], hi[1], 0.1)), -1).reshape(-1, 2)
     ia, ib = a.contains_xy(g), b.contains_xy(g)
-    union = (ia | ib).sum()
-    return float((ia & ib).sum() / union) if union else 0.0
+    den = min(ia.sum(), ib.sum()) if of_smaller else (ia | ib).sum()
+    return float((ia & ib).sum() / den) if den else 0.0
 
 
 def _identity_conflict(ta, tb) -> bool:
@@ -520,7 +571,7 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
-    cleaned = [clean_points(t.xyz, ground_z) for t in tracks]
+    cleaned = [clean_points(t.xyz[inside_track_boxes(t.xyz, t.observations)], ground_z) for t in tracks]
     if cfg.kind == "sphere":
         clouds = []
         for x in cleaned:
@@ -533,22 +584,24 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         return out
     if cfg.kind != "cuboid":
         raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
-    fits = []
+    fits, mains = [], []
     for t, xyz in zip(tracks, cleaned):
         parts = split_objects(xyz)
+        mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
         fits.append(fit_cuboid(parts[0], t.observations, ground_z) if ok else None)
     groups = group_tracks(tracks, fits, cleaned)
 
     def fit_group(g):
-        xyz = np.concatenate([cleaned[i] for i in g])
-        parts = split_objects(xyz)
-        if not parts or len(parts[0]) < cfg.cuboid_min_points:
+        # the tracks' objects together; not split again, since a container's face seen
+        # from afar is sparse and DBSCAN would cut it into pieces
+        xyz = np.concatenate([mains[i] for i in g])
+        if len(xyz) < cfg.cuboid_min_points:
             return None, None  # a few stray points that no container explains
-        fit = fit_cuboid(parts[0], [o for i in g for o in tracks[i].observations], ground_z)
+        fit = fit_cuboid(xyz, [o for i in g for o in tracks[i].observations], ground_z)
         if fit is None or fit.residual_m > cfg.cuboid_max_residual:
             return None, None
-        return fit, parts[0]
+        return fit, xyz
     fitted = [(g, *fit_group(g)) for g in groups]
     fitted = [f for f in fitted if f[1] is not None]
     fitted = _absorb_supported(fitted, tracks, fit_group)
@@ -559,10 +612,20 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     return models
 
 
-def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5):
+def _group_identity(tracks, g) -> list:
+    """[tag ID, firm ISO code] of a group of tracks (the first found of each, or None)."""
+    tag = next((tracks[i].tag_id for i in g if tracks[i].tag_id is not None), None)
+    code = next((tracks[i].strong_code for i in g if tracks[i].strong_code is not None), None)
+    return [tag, code]
+
+
+def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5, interpenetrate=0.3):
     """A smaller model most of whose points lie on a bigger model (inside its footprint
     grown by ``margin``, less than a tight row's gap) is part of that container: a small
-    track's partial view fitted on its own lands beside the container it shows."""
+    track's partial view fitted on its own lands beside the container it shows.  So is one
+    whose footprint overlaps the bigger one's by more than ``interpenetrate`` of its own
+    area: two containers on the ground cannot stand in one place (tight rows do not
+    overlap at all)."""
     changed = True
     while changed:
         changed = False
@@ -571,10 +634,10 @@ def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5):
             g_small, fit_small, pts = fitted[a]
             for b in range(a):
                 g_big, fit_big, _ = fitted[b]
-                if fit_big.contains_xy(pts[:, :2], margin).mean() < support:
+                if (fit_big.contains_xy(pts[:, :2], margin).mean() < support
+                        and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate):
                     continue
-                ident = lambda g: ([tracks[i].tag_id for i in g if tracks[i].tag_id is not None][:1] or [None])[0]
-                if ident(g_small) is not None and ident(g_big) is not None and ident(g_small) != ident(g_big):
+                if _identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big)):
                     continue
                 g = g_big + g_small
                 fit, p = fit_group(g)

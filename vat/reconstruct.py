@@ -33,7 +33,8 @@ Steps (each timed, see ``tools/bench_reconstruct.py``):
    ``cfg.ba_refine`` can free intrinsics, rig and frame poses (under survey position
    priors) after the structure-only pass, see :func:`bundle_adjust`;
    then points with a large reprojection error are dropped, and per track the occluder
-   test drops points that lie in front of the track's main surface (see ``_occluder_votes``).
+   test drops points that lie in front of the plane of the track's dominant face (see
+   ``_occluder_votes``).
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ DEFAULTS = dict(
     max_error_px=3.0,         # points with a larger mean reprojection error after BA are dropped
     max_depth_m=80.0,         # points farther than this from every observing camera are dropped
     occluder_filter=True,
-    occluder_rel_jump=0.06,   # neighbouring points whose ranges differ by more than this share are not one surface
+    occluder_rel_tol=0.05,    # a point nearer than its track's dominant face plane by this share of its range is an occluder
     refine_points_only=True,  # legacy: False = ba_refine "focal,extra" (the BA itself: ReconstructConfig.ba_refine)
     ba_min_frame_obs=30,      # pose refinement: frames observing fewer points stay constant
     ba_min_camera_obs=200,    # intrinsics refinement: cameras with fewer observations stay constant
@@ -399,55 +400,39 @@ def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print)
 # ------------------------------------------------------------------ occluder filter
 
 
-def _occluder_votes(pt_rows, images, centres, rel_jump=0.06, k=8):
-    """Per track and image: the points (given as (point, u, v, range)) form depth-continuous
-    groups (k nearest neighbours in the image whose ranges differ by less than rel_jump);
-    the group with the largest image extent is the track's surface (a container fills its
-    box), and a point in another group that is nearer than that surface is an occluder
-    vote.  Returns {point: n_votes} for this track."""
-    from scipy.spatial import cKDTree
-    votes = defaultdict(int)
-    seen = defaultdict(int)
-    for i, rows in pt_rows.items():
-        if len(rows) < 8:
-            for r in rows:
-                seen[r[0]] += 1
+def _occluder_votes(pt_rows, images, centres, rel_tol=0.05, iters=200, min_points=8):
+    """Per track and image: the dominant plane of the track's points (RANSAC in inverse
+    range, ``1 / r = w . ray``, residual ``|r (w . ray) - 1| < rel_tol``) is the container's
+    largest visible face, since a container fills its box.  A container is convex, so all
+    of its visible surface lies on or behind the plane of any of its visible faces; a
+    point nearer than that plane by more than ``rel_tol`` of its range is in front of the
+    container (a car, a pallet, the ground before it): an occluder vote.  ``pt_rows`` is
+    {image: [(point, u, v, range, xyz), ...]}.  Returns ({point: votes}, {point: images
+    tested}) for this track."""
+    votes, seen = defaultdict(int), defaultdict(int)
+    rng = np.random.default_rng(0)  # deterministic: the same model gives the same clouds
+    for li, rows in sorted(pt_rows.items()):
+        if len(rows) < min_points:
             continue
-        P = np.array([r[0] for r in rows])
-        uv = np.array([[r[1], r[2]] for r in rows])
-        rng = np.array([r[3] for r in rows])
-        tree = cKDTree(uv)
-        kk = min(k + 1, len(rows))
-        _, nn = tree.query(uv, k=kk)
-        uf = _UnionFind(len(rows))
-        for a in range(len(rows)):
-            for b in nn[a, 1:]:
-                if abs(rng[a] - rng[b]) < rel_jump * min(rng[a], rng[b]):
-                    uf.union(a, b)
-        lab = np.array([uf.find(a) for a in range(len(rows))])
-        best, best_ext = None, -1.0
-        for l in np.unique(lab):
-            sel = lab == l
-            if sel.sum() < 3:
-                continue
-            ext = np.ptp(uv[sel, 0]) * np.ptp(uv[sel, 1]) * math.sqrt(sel.sum())
-            if ext > best_ext:
-                best, best_ext = l, ext
-        if best is None:
-            for p in P:
-                seen[p] += 1
+        pids = [r[0] for r in rows]
+        V = np.array([r[4] for r in rows]) - centres[li]
+        r = np.linalg.norm(V, axis=1)
+        d = V / r[:, None]
+        s = np.stack([rng.choice(len(rows), 3, replace=False) for _ in range(iters)])
+        A, b = d[s], 1.0 / r[s]
+        ok = np.abs(np.linalg.det(A)) > 1e-9
+        if not ok.any():
             continue
-        main = lab == best
-        surf = cKDTree(uv[main])
-        for a in range(len(rows)):
-            seen[P[a]] += 1
-            if main[a]:
-                continue
-            # nearer than the main surface around it: an occluder in front of the container
-            _, j = surf.query(uv[a], k=min(5, int(main.sum())))
-            ref = np.median(rng[main][np.atleast_1d(j)])
-            if rng[a] < ref * (1 - rel_jump):
-                votes[P[a]] += 1
+        W = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]           # (k, 3) plane hypotheses
+        inl = np.abs(r[None] * (W @ d.T) - 1.0) < rel_tol               # (k, N)
+        best = inl[np.argmax(inl.sum(axis=1))]
+        w, *_ = np.linalg.lstsq(d[best], 1.0 / r[best], rcond=None)      # refit on its inliers
+        pred = d @ w                                                       # 1 / plane range per ray
+        front = (pred > 0) & (r * pred < 1.0 - rel_tol)
+        for k, p in enumerate(pids):
+            seen[p] += 1
+            if front[k]:
+                votes[p] += 1
     return votes, seen
 
 
@@ -550,11 +535,13 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     if unknown:
         raise TypeError(f"reconstruct: unknown option(s) {', '.join(sorted(unknown))}")
     opts.update(options)
-    parse_ba_refine(cfg.ba_refine)  # fail before the slow steps on a bad setting
+    if cfg.ba_refine != "auto":
+        parse_ba_refine(cfg.ba_refine)  # fail before the slow steps on a bad setting
     ws = Path(workspace)
     timings = {}
     t_all = time.perf_counter()
     survey = load_survey(ws)
+    refine, prior_sigma = resolve_ba_refine(cfg, survey)
     tdir = Path(tracks_dir) if tracks_dir is not None else ws / "tracks"
     mot = load_tracks(survey, tdir, log)
 
@@ -664,7 +651,7 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
 
     # 4. bundle adjustment (structure only unless cfg.ba_refine says more)
     t0 = time.perf_counter()
-    ba_summary = bundle_adjust(rec, opts, log, refine=cfg.ba_refine, prior_sigma_m=cfg.ba_prior_sigma_m)
+    ba_summary = bundle_adjust(rec, opts, log, refine=refine, prior_sigma_m=prior_sigma)
     timings["bundle_adjustment"] = time.perf_counter() - t0
 
     # filtering: reprojection error, depth, occluders
@@ -676,7 +663,7 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     point_tracks = _point_tracks(rec, images, img_index)
     dropped_occ = 0
     if opts["occluder_filter"]:
-        dropped_occ = _filter_occluders(rec, images, img_index, centres, point_tracks, opts["occluder_rel_jump"])
+        dropped_occ = _filter_occluders(rec, images, img_index, centres, point_tracks, opts["occluder_rel_tol"])
         point_tracks = _point_tracks(rec, images, img_index)
     rec.update_point_3d_errors()
     mre = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
@@ -771,9 +758,10 @@ def _in_sorted(arr, v):
     return j < len(arr) and arr[j] == v
 
 
-def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_jump=0.06):
-    """Drops a point's assignment to a track when, in most of the track's images that see
-    it, it lies in front of the track's main surface; deletes points left with no track."""
+def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_tol=0.05):
+    """Drops a point's assignment to a track when, in most of the track's images that test
+    it, it lies in front of the plane of the track's dominant face (``_occluder_votes``);
+    deletes points left with no track."""
     by_track = defaultdict(lambda: defaultdict(list))
     for pid, tr in point_tracks.items():
         p = rec.point3D(pid)
@@ -783,7 +771,7 @@ def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_jump=0.
             for key in tr:
                 if key in im.members and _in_sorted(im.members[key], el.point2D_idx):
                     u, v = im.xy[el.point2D_idx]
-                    by_track[key][li].append((pid, u, v, float(np.linalg.norm(p.xyz - centres[li]))))
+                    by_track[key][li].append((pid, u, v, float(np.linalg.norm(p.xyz - centres[li])), p.xyz))
     dropped = 0
     for key, pt_rows in by_track.items():
         # a whole-image "track" (Strecha photographs) has no container filling its box
@@ -791,7 +779,7 @@ def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_jump=0.
                  for li in pt_rows]
         if np.median(cover) > 0.9:
             continue
-        votes, seen = _occluder_votes(pt_rows, images, centres, rel_jump=rel_jump)
+        votes, seen = _occluder_votes(pt_rows, images, centres, rel_tol=rel_tol)
         for pid, n in votes.items():
             if n * 2 > seen[pid] and key in point_tracks[pid]:
                 del point_tracks[pid][key]
@@ -808,6 +796,23 @@ only (the default); ``focal`` / ``extra`` the focal lengths / distortion of ever
 ``rig`` the non-reference cameras' ``sensor_from_rig``; ``positions`` the frames'
 positions (rotations kept) and ``poses`` the frames' whole poses, both under position
 priors from the survey poses."""
+
+
+AUTO_REFINE = "focal,extra,rig,poses"
+"""What ``ba_refine: auto`` frees on a survey whose poses are not declared exact: the
+setting that measured best under Spot-like odometry and calibration error
+(docs/reconstruction.md)."""
+
+
+def resolve_ba_refine(cfg: ReconstructConfig, survey) -> tuple[str, float]:
+    """The refinement and the position prior's sigma for this survey: ``auto`` keeps
+    everything fixed when rig.yaml declares the poses exact (``pose_sigma_m: 0``) and frees
+    ``AUTO_REFINE`` otherwise; a declared ``pose_sigma_m`` > 0 is the prior's sigma."""
+    declared = getattr(survey, "pose_sigma_m", None)
+    refine = cfg.ba_refine
+    if refine == "auto":
+        refine = "points" if declared == 0 else AUTO_REFINE
+    return refine, (declared if declared else cfg.ba_prior_sigma_m)
 
 
 def parse_ba_refine(spec) -> set[str]:

@@ -8,6 +8,10 @@
 
 ``rig.yaml``::
 
+    pose_sigma_m: 0.05            # optional: how far the frames' positions may be off (m,
+                                  # per axis).  0 = exact (surveyed ground truth, e.g. the
+                                  # Strecha sets): bundle adjustment then keeps poses, rig
+                                  # and intrinsics.  Absent = robot odometry (Spot)
     cameras:
       - name: c0                  # c0..c4
         model: OPENCV_FISHEYE         # or PINHOLE (params fx fy cx cy: undistorted images)
@@ -67,6 +71,7 @@ class Survey:
     root: Path  # the survey/ folder
     cameras: dict[str, RigCamera]
     frames: list[Frame] = field(default_factory=list)
+    pose_sigma_m: float | None = None  # rig.yaml's pose_sigma_m: 0 exact poses, None not declared
 
     def image_path(self, frame: Frame, cam: str) -> Path | None:
         rel = frame.images.get(cam)
@@ -95,11 +100,12 @@ def _T_to_yaml(T):
     return {"rotation": [round(float(v), 12) for v in q], "translation": [round(float(v), 9) for v in t]}
 
 
-def write_rig(path, cameras: dict[str, RigCamera]) -> None:
-    doc = {"cameras": [
+def write_rig(path, cameras: dict[str, RigCamera], pose_sigma_m: float | None = None) -> None:
+    doc = {} if pose_sigma_m is None else {"pose_sigma_m": float(pose_sigma_m)}
+    doc["cameras"] = [
         {"name": rc.name, "model": camera_model_name(rc.camera), "width": rc.camera.width, "height": rc.camera.height,
          "params": [float(p) for p in rc.camera.params], "T_body_camera": _T_to_yaml(rc.T_body_camera)}
-        for rc in cameras.values()]}
+        for rc in cameras.values()]
     with atomic_path(path) as tmp:
         tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
 
@@ -184,6 +190,17 @@ def load_rig(path) -> dict[str, RigCamera]:
         t = _finite_list(f"{where}: field 'T_body_camera.translation'", T.get("translation"), 3, "translation [x, y, z]")
         cams[name] = RigCamera(name, cam, T_from_quat_t(q, t))
     return cams
+
+
+def load_pose_sigma(path) -> float | None:
+    """rig.yaml's optional ``pose_sigma_m`` (a number >= 0), None when absent."""
+    doc = read_yaml(Path(path), "rig file")
+    v = doc.get("pose_sigma_m") if isinstance(doc, dict) else None
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        raise VatError(f"{path}: field 'pose_sigma_m'", f"must be a number >= 0 (metres; 0 = exact poses), got {v!r}")
+    return float(v)
 
 
 def _image_size(path: Path):
@@ -277,7 +294,7 @@ def load_survey(workspace, check_images: bool = True) -> Survey:
         raise VatError(root, "no survey folder (expected rig.yaml, frames.csv and images/)")
     cameras = load_rig(root / "rig.yaml")
     frames = load_frames(root / "frames.csv", cameras, root, check_images=check_images)
-    return Survey(root, cameras, frames)
+    return Survey(root, cameras, frames, pose_sigma_m=load_pose_sigma(root / "rig.yaml"))
 
 
 def read_image(survey: Survey, frame: Frame, cam: str, flags=None) -> np.ndarray:
