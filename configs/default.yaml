@@ -24,7 +24,7 @@ reconstruct:
   frame_window: 3
   epipolar_px: 5.0
   min_tri_angle_deg: 5.0
-  ba_refine: points
+  ba_refine: auto
   ba_prior_sigma_m: 0.05
 model:
   kind: cuboid

@@ -165,8 +165,8 @@ NOISE = {"position_sigma": 0.02, "drift_per_m": 0.01, "yaw_drift_deg_per_m": 0.0
 
 @pytest.fixture(scope="module")
 def tiny_noisy(tmp_path_factory):
-    """The tiny survey with pose and calibration noise, reconstructed with the default
-    (structure-only) bundle adjustment."""
+    """The tiny survey with pose and calibration noise, reconstructed with structure-only
+    bundle adjustment."""
     import yaml
     from vat.simulate import simulate
     d = tmp_path_factory.mktemp("recon_noisy")
@@ -175,7 +175,8 @@ def tiny_noisy(tmp_path_factory):
     (d / "scene.yaml").write_text(yaml.safe_dump(doc))
     ws = d / "tiny"
     simulate(str(d / "scene.yaml"), str(ws), log=lambda m: None)
-    summary = reconstruct(ws, tracks_dir=ws / "truth" / "mot", log=lambda m: None)
+    summary = reconstruct(ws, ReconstructConfig(ba_refine="points"), tracks_dir=ws / "truth" / "mot",
+                          log=lambda m: None)
     return ws, summary
 
 
@@ -193,20 +194,48 @@ def _pose_change(rec, ref):
     return max(dc), max(dr)
 
 
-def test_structure_only_default_keeps_noisy_survey_poses(tiny_noisy):
+def _assert_survey_poses_and_intrinsics(ws):
     import pycolmap
-    ws, summary = tiny_noisy
-    assert ReconstructConfig().ba_refine == "points"
-    assert summary["ba"]["refine"] == ["points"] and summary["config"]["ba_refine"] == "points"
     rec = pycolmap.Reconstruction(str(ws / "sparse"))
     survey = load_survey(ws)
     by_name = {f.images[c]: (f, c) for f in survey.frames for c in f.images}
     for im in rec.images.values():
         f, c = by_name[im.name]
         np.testing.assert_allclose(im.cam_from_world().matrix(), survey.cam_from_world(f, c)[:3, :], atol=1e-8)
-    for cam in rec.cameras.values():  # intrinsics untouched too (+0.5: COLMAP's pixel centres)
+    for cam in rec.cameras.values():  # intrinsics untouched too
         rc = survey.cameras[f"c{cam.camera_id - 1}"].camera
         np.testing.assert_allclose(cam.params[:2], [rc.fx, rc.fy], rtol=1e-12)
+
+
+def test_structure_only_keeps_noisy_survey_poses(tiny_noisy):
+    ws, summary = tiny_noisy
+    assert summary["ba"]["refine"] == ["points"] and summary["config"]["ba_refine"] == "points"
+    _assert_survey_poses_and_intrinsics(ws)
+
+
+def test_auto_refines_odometry_and_keeps_declared_exact_poses(tiny_noisy, tmp_path):
+    """The default ``auto``: a survey that does not declare its poses exact (robot
+    odometry) gets focal, distortion, rig and poses refined; one that declares
+    ``pose_sigma_m: 0`` keeps its poses, rig and intrinsics."""
+    import shutil
+    import yaml
+    from vat.reconstruct import AUTO_REFINE
+    ws, _ = tiny_noisy
+    assert ReconstructConfig().ba_refine == "auto"
+    odo = tmp_path / "odometry"
+    shutil.copytree(ws / "survey", odo / "survey")
+    s = reconstruct(odo, tracks_dir=ws / "truth" / "mot", log=lambda m: None)
+    assert s["ba"]["refine"] == sorted(AUTO_REFINE.split(",")) and s["config"]["ba_refine"] == "auto"
+    assert s["mean_reprojection_error"] <= 1.0
+    exact = tmp_path / "exact"
+    shutil.copytree(ws / "survey", exact / "survey")
+    rig = exact / "survey" / "rig.yaml"
+    doc = yaml.safe_load(rig.read_text())
+    doc["pose_sigma_m"] = 0
+    rig.write_text(yaml.safe_dump(doc, sort_keys=False))
+    s = reconstruct(exact, tracks_dir=ws / "truth" / "mot", log=lambda m: None)
+    assert s["ba"]["refine"] == ["points"]
+    _assert_survey_poses_and_intrinsics(exact)
 
 
 @pytest.mark.parametrize("refine", ["focal,extra", "rig", "positions", "poses"])

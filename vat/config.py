@@ -71,14 +71,17 @@ class ReconstructConfig:
     """Thesis: keep matches within 5 px of the epipolar line from the known poses."""
     min_tri_angle_deg: float = 5.0
     """Thesis minimum parallax 5 degrees (COLMAP's default is 1.5)."""
-    ba_refine: str = "points"
+    ba_refine: str = "auto"
     """What bundle adjustment refines besides the points, comma-separated: ``points`` (structure
-    only, the default), ``focal``, ``extra`` (intrinsics per camera), ``rig`` (the cameras'
-    mounting, sensor_from_rig), ``positions`` or ``poses`` (the frames, under position priors
-    from the survey); see docs/reconstruction.md for what each measured."""
+    only), ``focal``, ``extra`` (intrinsics per camera), ``rig`` (the cameras' mounting,
+    sensor_from_rig), ``positions`` or ``poses`` (the frames, under position priors from the
+    survey); ``auto`` (default): ``focal,extra,rig,poses``, what measured best under
+    odometry and calibration error, unless rig.yaml declares the poses exact
+    (``pose_sigma_m: 0``, e.g. an imported Strecha set), then ``points``; see
+    docs/reconstruction.md."""
     ba_prior_sigma_m: float = 0.05
     """Standard deviation (m, per axis) of the survey positions as priors when ``ba_refine``
-    frees positions or poses."""
+    frees positions or poses (rig.yaml's ``pose_sigma_m`` replaces it where it is given)."""
 
 
 @dataclass
