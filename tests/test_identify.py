@@ -39,9 +39,9 @@ def test_tag_identified_and_placed_in_vision(ws):
     assert codes and set(codes) == {"MSKU9070323"}
 
 
-def test_ocr_stops_early_on_two_agreeing_or_two_empty_readings(monkeypatch):
-    """Each track's boxes are read biggest first; two agreeing codes, or two boxes with
-    nothing legible, end a track's reading; a disagreement reads up to four."""
+def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
+    """Each track's boxes are read biggest first; two agreeing codes end a track's
+    reading; anything else reads up to four."""
     import vat.codes
     import vat.identify as ident
     from vat.config import IdentifyConfig
@@ -69,8 +69,8 @@ def test_ocr_stops_early_on_two_agreeing_or_two_empty_readings(monkeypatch):
     monkeypatch.setattr(ident, "read_image", lambda survey, frame, cam: Image())
     monkeypatch.setattr(vat.codes, "read_codes", fake_read)
     readings = ident._read_track_codes(None, frames, areas, IdentifyConfig(), log=lambda *a: None)
-    assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 2, "differ": 4, "one": 4}
-    assert [len(readings[name]) for name in script] == [2, 2, 4, 4]
+    assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 4, "differ": 4, "one": 4}
+    assert [len(readings[name]) for name in script] == [2, 4, 4, 4]
 
 
 class _Box(tuple):

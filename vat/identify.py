@@ -41,8 +41,9 @@ def _crop_box(box, margin, w, h):
 def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
     """OCR of each track's largest boxes (at most ``OCR_FRAMES_PER_TRACK``), biggest first,
     in rounds over all tracks.  A track stops after two boxes when they agree on a code
-    (firm: a code read in two frames) or when both read nothing (its largest views show no
-    legible code); otherwise it goes on to its third and fourth box."""
+    (firm: a code read in two frames); otherwise it goes on to its third and fourth box
+    (a code is often legible only in some views: on the thesis survey B2's code was read
+    in its third and fourth boxes only)."""
     from .codes import read_codes
     todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]]
             for name, lst in areas.items()}
@@ -55,7 +56,7 @@ def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
                 continue
             if rnd == 2:
                 codes = [{r["code"] for r in rs} for rs in readings[name]]
-                if not codes[0] and not codes[1] or codes[0] & codes[1]:
+                if codes[0] & codes[1]:
                     continue
             elif rnd > 2 and name not in active:
                 continue

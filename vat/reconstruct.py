@@ -30,8 +30,9 @@ Steps (each timed, see ``tools/bench_reconstruct.py``):
    with ``pycolmap.estimate_triangulation`` (LO-RANSAC, reprojection residual, fixed poses)
    and kept when its largest triangulation angle reaches ``cfg.min_tri_angle_deg``.
 4. bundle adjustment: structure only (poses, rig and intrinsics constant), Cauchy loss;
-   ``cfg.ba_refine`` can free intrinsics, rig and frame poses (under survey position
-   priors) after the structure-only pass, see :func:`bundle_adjust`;
+   then ``cfg.ba_refine`` frees intrinsics, rig and frame poses (under survey position
+   priors; by default unless rig.yaml declares the poses exact, see
+   :func:`resolve_ba_refine` and :func:`bundle_adjust`);
    then points with a large reprojection error are dropped, and per track the occluder
    test drops points that lie in front of the plane of the track's dominant face (see
    ``_occluder_votes``).
