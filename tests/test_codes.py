@@ -273,3 +273,17 @@ def test_gate_photos_codes_read_exactly_and_no_wrong_code_accepted():
         wrong += [(v.name, g) for g in got if g not in passage[v.parent.name]]
     assert wrong == []
     assert exact >= 24, f"{exact} of 25 codes read exactly"
+
+
+def test_size_type_codes_read_whole_lines_only():
+    from vat.codes import _attach_size_types, size_class_of, size_type_of
+    assert size_type_of("42G1") == "42G1" and size_type_of("45 G1") == "45G1"
+    assert size_type_of("2201") == "22G1"  # OCR's 0 for the group letter G
+    assert size_type_of("TARE 2200 KG") is None and size_type_of("22G") is None and size_type_of("4711") is None
+    assert [size_class_of(t) for t in ("22G1", "42G1", "45G1", "25G1", "L5G1", None)] == \
+        ["20ft", "40ft", "40ft_hc", "20ft_hc", None, None]
+    codes = [{"code": "MAEU1395957", "box": [100, 100, 300, 140]}, {"code": "CSQU1475146", "box": [600, 100, 800, 140]}]
+    lines = [{"text": "42G1", "score": 0.9, "box": [[120, 160], [200, 160], [200, 190], [120, 190]]},  # under the first
+             {"text": "22G1", "score": 0.9, "box": [[620, 400], [700, 400], [700, 430], [620, 430]]}]  # far below the second
+    _attach_size_types(codes, lines)
+    assert codes[0]["size_type"] == "42G1" and codes[1]["size_type"] is None

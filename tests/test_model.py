@@ -62,6 +62,26 @@ def test_cuboid_fit_recovers_the_container(centre, yaw_deg, size_class, cam):
     assert fit.residual_m < 0.05
 
 
+def test_size_type_hint_fixes_the_length_of_a_door_end_seen_head_on():
+    """A 40 ft container seen only from its door end: the points and boxes show no length,
+    so alone it fits as a 20 ft box; with the size-type code's class it is 40 ft, its door
+    end where it was seen and its centre 6 m behind it."""
+    rng = np.random.default_rng(6)
+    L, W, H = SIZE_CLASSES["40ft"]
+    centre = (8.0, 4.0 + L / 2)
+    t = track(rng, "c1:1", centre, np.pi / 2, "40ft", "c1", xs=np.arange(2, 14, 0.6))
+    door = box_corners([centre[0], 4.0, 0], (0.01, W, H), np.pi / 2)
+    for ob in t.observations:
+        ob.box = _projected_box(ob, door)
+    obs = [ob for ob in t.observations if ob.box is not None]
+    xyz = np.c_[rng.uniform(centre[0] - W / 2, centre[0] + W / 2, 300), np.full(300, 4.0),
+                rng.uniform(0.2, H - 0.1, 300)] + rng.normal(0, 0.02, (300, 3))
+    assert fit_cuboid(xyz, obs, 0.0).size_class != "40ft"  # what the geometry alone says
+    fit = fit_cuboid(xyz, obs, 0.0, size_class="40ft")
+    assert fit.size_class == "40ft" and np.linalg.norm(fit.centre[:2] - centre) < 0.15
+    assert heading_error_deg(fit.yaw, np.pi / 2) < 2.0
+
+
 def test_estimate_yaw_modulo_90():
     rng = np.random.default_rng(2)
     for deg in (0.0, 17.0, 44.0, 71.5):

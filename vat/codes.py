@@ -275,11 +275,65 @@ def read_codes(image_bgr: np.ndarray, roi=None) -> list[dict]:
         if x1 - x0 < 2 or y1 - y0 < 2:
             return []
         img = img[y0:y1, x0:x1]
-    codes, partial = _parse(ocr_lines(np.ascontiguousarray(img)))
+    lines = ocr_lines(np.ascontiguousarray(img))
+    codes, partial = _parse(lines)
     codes += _second_look(img, codes, partial)
+    _attach_size_types(codes, lines)
     for c in codes:
         c["box"] = [c["box"][0] + x0, c["box"][1] + y0, c["box"][2] + x0, c["box"][3] + y0]
     return codes
+
+
+# ISO 6346 size and type: length code (2 = 20 ft, 4 = 40 ft, L = 45 ft), height code
+# (0 = 8 ft, 2 = 8 ft 6 in, 5 = 9 ft 6 in: high cube), type group letter, type digit.
+_SIZE_TYPE_RE = re.compile(r"^([24L])([0245])([A-Z0-9])([0-9])$")
+_SIZE_CLASSES = {("2", "0"): "20ft", ("2", "2"): "20ft", ("2", "5"): "20ft_hc",
+                 ("4", "0"): "40ft", ("4", "2"): "40ft", ("4", "5"): "40ft_hc"}
+
+
+def size_type_of(text: str) -> str | None:
+    """A whole OCR line read as an ISO 6346 size-type code (``"42G1"``; OCR's ``0``/``6``
+    for the group letter ``G`` are read as ``G``), or None.  Only a line that is nothing
+    else counts: "TARE 2200 KG" holds a 4-digit number but is no size-type code."""
+    t = _normalize(text)
+    m = _SIZE_TYPE_RE.match(t)
+    if not m:
+        return None
+    length, height, group, digit = m.groups()
+    if group in "06":
+        group = "G"
+    if not group.isalpha():
+        return None
+    return length + height + group + digit
+
+
+def size_class_of(size_type: str | None) -> str | None:
+    """The ISO 668 size class (vat's names: 20ft, 40ft, 20ft_hc, 40ft_hc) a size-type code
+    gives, None for others (45 ft) or None."""
+    if not size_type:
+        return None
+    return _SIZE_CLASSES.get((size_type[0], size_type[1]))
+
+
+def _attach_size_types(codes: list[dict], lines: list[dict]) -> None:
+    """Give each code the size-type line painted under it: below the code's top, overlapping
+    it sideways, within 2.5 code heights of its bottom; the nearest wins."""
+    cands = []
+    for ln in lines:
+        st = size_type_of(ln["text"])
+        if st:
+            cands.append((st, _rect(ln["box"])))
+    for c in codes:
+        x0, y0, x1, y1 = c["box"]
+        h = max(y1 - y0, 1.0)
+        best = None
+        for st, (a0, b0, a1, b1) in cands:
+            if b0 < y0 or min(x1, a1) - max(x0, a0) <= 0:
+                continue
+            gap = max(0.0, b0 - y1)
+            if gap <= 2.5 * h and (best is None or gap < best[0]):
+                best = (gap, st)
+        c["size_type"] = best[1] if best else None
 
 
 _SECOND_LOOKS = 4

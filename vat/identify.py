@@ -7,7 +7,8 @@ out: ``WORKSPACE/tags.json``: per track the tag ID by vote over its frames, and 
      ``T_vision_tag = T_vision_body * T_body_camera * T_camera_tag`` (IPPE-square PnP on the
      fisheye corners, tag size from the config);
      ``WORKSPACE/codes.json``: per track the ISO 6346 code by vote over its best frames
-     (only codes with a right check digit are ever read).
+     (only codes with a right check digit are ever read), and the size-type code painted
+     under it (``22G1``, ``45G1``: the container's length and height) where one was read.
 
 Only tags inside a track's (slightly enlarged) box count, as in the thesis.  Tags are
 searched on the raw fisheye crop: corners and pose then use the exact lens model, and the
@@ -151,8 +152,13 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
         code_rows = []
         for name in sorted(set(areas)):
             flat = [r["code"] for rs in readings.get(name, []) for r in rs]
-            code_rows.append({"track": name, "code": vote_codes(readings.get(name, [])),
-                              "votes": dict(Counter(flat)), "readings": len(flat)})
+            code = vote_codes(readings.get(name, []))
+            # the size-type code painted under the winning code (ISO 6346: 22G1, 45G1, ...)
+            st = Counter(r["size_type"] for rs in readings.get(name, []) for r in rs
+                         if r["code"] == code and r.get("size_type"))
+            code_rows.append({"track": name, "code": code, "votes": dict(Counter(flat)), "readings": len(flat),
+                              "size_type": st.most_common(1)[0][0] if st else None,
+                              "size_type_votes": dict(st)})
         write_json(ws / "codes.json", {"tracks": code_rows})
         out["codes"] = code_rows
     ided = sum(1 for t in tracks if t["tag_id"] is not None)

@@ -64,6 +64,7 @@ class TrackCloud:
     iso_code: str | None = None
     code_votes: dict = field(default_factory=dict)  # ISO 6346 code -> frames that read it
     frames: list = field(default_factory=list)
+    size_type: str | None = None  # ISO 6346 size-type code read under the code ("42G1")
 
     @property
     def strong_code(self) -> str | None:
@@ -265,12 +266,15 @@ class Cuboid:
         return (np.abs(u) <= self.size[0] / 2 + margin) & (np.abs(v) <= self.size[1] / 2 + margin)
 
 
-def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0) -> Cuboid | None:
+def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0,
+               size_class: str | None = None) -> Cuboid | None:
     """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
 
     Candidates (size class x the two axis assignments x face positions) are ranked by the
     points' distance to the surface alone; the best few of each size class are then scored
-    with the 2D-box term too, and the winner is refined on a coarse-to-fine grid."""
+    with the 2D-box term too, and the winner is refined on a coarse-to-fine grid.
+    ``size_class`` (from the size-type code painted on the container) fixes the class: a
+    door end seen head-on shows nothing of the container's length."""
     if len(xyz) < 6:
         return None
     yaw0 = estimate_yaw(xyz[:, :2])
@@ -290,7 +294,8 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
         return point_cost(centre, yaw, size) + box_weight * _box_cost(obs, centre, yaw, size, ground_z)
 
     shortlist = []
-    for size_class, size in SIZE_CLASSES.items():
+    classes = {size_class: SIZE_CLASSES[size_class]} if size_class in SIZE_CLASSES else SIZE_CLASSES
+    for size_class, size in classes.items():
         L, W, H = size
         ranked = []
         for yaw in (yaw0, yaw0 + np.pi / 2):
@@ -567,6 +572,7 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
                 setattr(t, attr, tr[key])
             if attr == "iso_code":
                 t.code_votes = dict(tr.get("votes") or ({tr[key]: 1} if tr.get(key) else {}))
+                t.size_type = tr.get("size_type")
 
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
@@ -589,7 +595,7 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         parts = split_objects(xyz)
         mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
-        fits.append(fit_cuboid(parts[0], t.observations, ground_z) if ok else None)
+        fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
     groups = group_tracks(tracks, fits, cleaned)
 
     def fit_group(g):
@@ -598,7 +604,8 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         xyz = np.concatenate([mains[i] for i in g])
         if len(xyz) < cfg.cuboid_min_points:
             return None, None  # a few stray points that no container explains
-        fit = fit_cuboid(xyz, [o for i in g for o in tracks[i].observations], ground_z)
+        fit = fit_cuboid(xyz, [o for i in g for o in tracks[i].observations], ground_z,
+                         size_class=_size_hint([tracks[i] for i in g]))
         if fit is None or fit.residual_m > cfg.cuboid_max_residual:
             return None, None
         return fit, xyz
@@ -610,6 +617,14 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
     return models
+
+
+def _size_hint(tracks) -> str | None:
+    """The size class the tracks' size-type codes agree on (None when none was read or
+    they disagree)."""
+    from .codes import size_class_of
+    classes = {size_class_of(t.size_type) for t in tracks if t.size_type} - {None}
+    return classes.pop() if len(classes) == 1 else None
 
 
 def _group_identity(tracks, g) -> list:
