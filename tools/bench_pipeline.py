@@ -7,7 +7,8 @@ stays untouched), in a child process per stage, and prints the wall time and the
 resident memory of each stage, the total, and images per second against the robot's
 capture rate (1.7 FPS x 5 cameras = 8.5 images/s).  ``--repeat-frames 2`` first builds a
 survey twice as long (the frames played again, later in time, the same poses) to show
-how the cost grows with the survey's length.
+how the cost grows with the survey's length (each repetition's images are symlinks under
+their own names, ``r<k>_<name>``).
 """
 from __future__ import annotations
 
@@ -27,13 +28,15 @@ CAPTURE_RATE = 1.7 * 5  # images per second the robot records
 
 
 def lengthen(src: Path, dst: Path, times: int) -> None:
-    """A survey ``times`` as long: the frames repeated, each repetition later in time."""
+    """A survey ``times`` as long: the frames repeated, each repetition later in time and
+    with its own image names (symlinks ``r<k>_<name>`` to the same files: stages refuse a
+    survey that names one image twice)."""
     (dst / "survey").mkdir(parents=True)
     shutil.copy(src / "survey" / "rig.yaml", dst / "survey" / "rig.yaml")
-    (dst / "survey" / "images").symlink_to((src / "survey" / "images").resolve())
     rows = list(csv.reader(open(src / "survey" / "frames.csv")))
     header, body = rows[0], rows[1:]
     t_col, f_col = header.index("timestamp"), header.index("frame")
+    cam_cols = [i for i, h in enumerate(header) if h.startswith("c") and h[1:].isdigit()]
     span = float(body[-1][t_col]) - float(body[0][t_col]) + 1.0
     out = [header]
     for k in range(times):
@@ -41,6 +44,13 @@ def lengthen(src: Path, dst: Path, times: int) -> None:
             r = list(r)
             r[f_col] = str(int(r[f_col]) + k * len(body))
             r[t_col] = f"{float(r[t_col]) + k * span:.6f}"
+            for c in cam_cols:
+                if r[c]:
+                    rel = str(Path(r[c]).parent / f"r{k}_{Path(r[c]).name}")
+                    link = dst / "survey" / rel
+                    link.parent.mkdir(parents=True, exist_ok=True)
+                    link.symlink_to((src / "survey" / r[c]).resolve())
+                    r[c] = rel
             out.append(r)
     with open(dst / "survey" / "frames.csv", "w", newline="") as fh:
         csv.writer(fh).writerows(out)
