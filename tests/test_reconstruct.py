@@ -48,9 +48,8 @@ def test_occluder_votes_hit_what_stands_in_front_of_the_dominant_face():
     X = np.vstack([wall, end, car, ground])
     kind = ["wall"] * 200 + ["end"] * 40 + ["car"] * 40 + ["ground"] * 20
     centres = [np.array([x, 0.0, 0.7]) for x in (-2.0, 0.0, 2.0)]
-    rows = {li: [(i, 0.0, 0.0, float(np.linalg.norm(X[i] - c)), X[i]) for i in range(len(X))]
-            for li, c in enumerate(centres)}
-    votes, seen = _occluder_votes(rows, None, centres)
+    rows = {li: [(i, X[i]) for i in range(len(X))] for li in range(len(centres))}
+    votes, seen = _occluder_votes(rows, centres)
     for i, k in enumerate(kind):
         assert seen[i] == 3
         assert (votes.get(i, 0) == 3) if k in ("car", "ground") else (votes.get(i, 0) == 0), (i, k)

@@ -49,21 +49,14 @@ def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
     todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]]
             for name, lst in areas.items()}
     readings: dict[str, list] = defaultdict(list)
+    firm: set[str] = set()  # tracks whose first two boxes agree on a code
     t0, n_read = time.time(), 0
     for rnd in range(OCR_FRAMES_PER_TRACK):
-        jobs = []
-        for name, boxes in todo.items():
-            if rnd >= len(boxes):
-                continue
-            if rnd == 2:
-                codes = [{r["code"] for r in rs} for rs in readings[name]]
-                if codes[0] & codes[1]:
-                    continue
-            elif rnd > 2 and name not in active:
-                continue
-            jobs.append((boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2]))
         if rnd == 2:
-            active = {j[2] for j in jobs}
+            firm = {name for name, rs in readings.items()
+                    if len(rs) == 2 and {r["code"] for r in rs[0]} & {r["code"] for r in rs[1]}}
+        jobs = [(boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2])
+                for name, boxes in todo.items() if rnd < len(boxes) and name not in firm]
         img_key, img = None, None
         for fi, cam, name, box in sorted(jobs, key=lambda j: (j[0], j[1])):
             if img_key != (fi, cam):

@@ -97,7 +97,6 @@ def inside_track_boxes(xyz: np.ndarray, observations: list, min_share: float = 0
     from slightly enlarged boxes, so a track's cloud also holds a strip of whatever stands
     next to its container (the neighbour 0.25 m away in a tight row); those points lie
     outside the box in nearly every frame."""
-    from .geometry import transform_points
     if not len(xyz) or not observations:
         return np.ones(len(xyz), bool)
     obs = observations[:: max(1, len(observations) // max_obs)]
@@ -622,7 +621,7 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
 def _size_hint(tracks) -> str | None:
     """The size class the tracks' size-type codes agree on (None when none was read or
     they disagree)."""
-    from .codes import size_class_of
+    from .codes import size_class_of  # lazily: vat.codes loads OpenCV
     classes = {size_class_of(t.size_type) for t in tracks if t.size_type} - {None}
     return classes.pop() if len(classes) == 1 else None
 

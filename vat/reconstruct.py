@@ -401,14 +401,14 @@ def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print)
 # ------------------------------------------------------------------ occluder filter
 
 
-def _occluder_votes(pt_rows, images, centres, rel_tol=0.05, iters=200, min_points=8):
+def _occluder_votes(pt_rows, centres, rel_tol=0.05, iters=200, min_points=8):
     """Per track and image: the dominant plane of the track's points (RANSAC in inverse
     range, ``1 / r = w . ray``, residual ``|r (w . ray) - 1| < rel_tol``) is the container's
     largest visible face, since a container fills its box.  A container is convex, so all
     of its visible surface lies on or behind the plane of any of its visible faces; a
     point nearer than that plane by more than ``rel_tol`` of its range is in front of the
     container (a car, a pallet, the ground before it): an occluder vote.  ``pt_rows`` is
-    {image: [(point, u, v, range, xyz), ...]}.  Returns ({point: votes}, {point: images
+    {image: [(point, xyz), ...]}, ``centres`` the images' camera centres.  Returns ({point: votes}, {point: images
     tested}) for this track."""
     votes, seen = defaultdict(int), defaultdict(int)
     rng = np.random.default_rng(0)  # deterministic: the same model gives the same clouds
@@ -416,7 +416,7 @@ def _occluder_votes(pt_rows, images, centres, rel_tol=0.05, iters=200, min_point
         if len(rows) < min_points:
             continue
         pids = [r[0] for r in rows]
-        V = np.array([r[4] for r in rows]) - centres[li]
+        V = np.array([r[1] for r in rows]) - centres[li]
         r = np.linalg.norm(V, axis=1)
         d = V / r[:, None]
         s = np.stack([rng.choice(len(rows), 3, replace=False) for _ in range(iters)])
@@ -536,13 +536,11 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     if unknown:
         raise TypeError(f"reconstruct: unknown option(s) {', '.join(sorted(unknown))}")
     opts.update(options)
-    if cfg.ba_refine != "auto":
-        parse_ba_refine(cfg.ba_refine)  # fail before the slow steps on a bad setting
     ws = Path(workspace)
     timings = {}
     t_all = time.perf_counter()
     survey = load_survey(ws)
-    refine, prior_sigma = resolve_ba_refine(cfg, survey)
+    refine, prior_sigma = resolve_ba_refine(cfg, survey)  # fails before the slow steps on a bad setting
     tdir = Path(tracks_dir) if tracks_dir is not None else ws / "tracks"
     mot = load_tracks(survey, tdir, log)
 
@@ -771,8 +769,7 @@ def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_tol=0.0
             im = images[li]
             for key in tr:
                 if key in im.members and _in_sorted(im.members[key], el.point2D_idx):
-                    u, v = im.xy[el.point2D_idx]
-                    by_track[key][li].append((pid, u, v, float(np.linalg.norm(p.xyz - centres[li])), p.xyz))
+                    by_track[key][li].append((pid, p.xyz))
     dropped = 0
     for key, pt_rows in by_track.items():
         # a whole-image "track" (Strecha photographs) has no container filling its box
@@ -780,7 +777,7 @@ def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_tol=0.0
                  for li in pt_rows]
         if np.median(cover) > 0.9:
             continue
-        votes, seen = _occluder_votes(pt_rows, images, centres, rel_tol=rel_tol)
+        votes, seen = _occluder_votes(pt_rows, centres, rel_tol=rel_tol)
         for pid, n in votes.items():
             if n * 2 > seen[pid] and key in point_tracks[pid]:
                 del point_tracks[pid][key]
@@ -808,11 +805,13 @@ setting that measured best under Spot-like odometry and calibration error
 def resolve_ba_refine(cfg: ReconstructConfig, survey) -> tuple[str, float]:
     """The refinement and the position prior's sigma for this survey: ``auto`` keeps
     everything fixed when rig.yaml declares the poses exact (``pose_sigma_m: 0``) and frees
-    ``AUTO_REFINE`` otherwise; a declared ``pose_sigma_m`` > 0 is the prior's sigma."""
-    declared = getattr(survey, "pose_sigma_m", None)
+    ``AUTO_REFINE`` otherwise; a declared ``pose_sigma_m`` > 0 is the prior's sigma.
+    Raises VatError on a setting ``parse_ba_refine`` does not know."""
+    declared = survey.pose_sigma_m
     refine = cfg.ba_refine
     if refine == "auto":
         refine = "points" if declared == 0 else AUTO_REFINE
+    parse_ba_refine(refine)
     return refine, (declared if declared else cfg.ba_prior_sigma_m)
 
 

@@ -144,7 +144,11 @@ def _check_quat(where, q):
 
 def load_rig(path) -> dict[str, RigCamera]:
     path = Path(path)
-    doc = read_yaml(path, "rig file")
+    return _rig_cameras(path, read_yaml(path, "rig file"))
+
+
+def _rig_cameras(path: Path, doc) -> dict[str, RigCamera]:
+    """The cameras of a parsed rig.yaml (``path`` names it in errors)."""
     if not isinstance(doc, dict) or not isinstance(doc.get("cameras"), list) or not doc["cameras"]:
         raise VatError(path, "field 'cameras' must be a non-empty list")
     cams: dict[str, RigCamera] = {}
@@ -192,9 +196,8 @@ def load_rig(path) -> dict[str, RigCamera]:
     return cams
 
 
-def load_pose_sigma(path) -> float | None:
-    """rig.yaml's optional ``pose_sigma_m`` (a number >= 0), None when absent."""
-    doc = read_yaml(Path(path), "rig file")
+def _pose_sigma(path: Path, doc) -> float | None:
+    """A parsed rig.yaml's optional ``pose_sigma_m`` (a number >= 0), None when absent."""
     v = doc.get("pose_sigma_m") if isinstance(doc, dict) else None
     if v is None:
         return None
@@ -292,9 +295,11 @@ def load_survey(workspace, check_images: bool = True) -> Survey:
     root = Path(workspace) / "survey"
     if not root.is_dir():
         raise VatError(root, "no survey folder (expected rig.yaml, frames.csv and images/)")
-    cameras = load_rig(root / "rig.yaml")
+    rig_path = root / "rig.yaml"
+    doc = read_yaml(rig_path, "rig file")
+    cameras = _rig_cameras(rig_path, doc)
     frames = load_frames(root / "frames.csv", cameras, root, check_images=check_images)
-    return Survey(root, cameras, frames, pose_sigma_m=load_pose_sigma(root / "rig.yaml"))
+    return Survey(root, cameras, frames, pose_sigma_m=_pose_sigma(rig_path, doc))
 
 
 def read_image(survey: Survey, frame: Frame, cam: str, flags=None) -> np.ndarray:
