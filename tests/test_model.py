@@ -82,6 +82,21 @@ def test_size_type_hint_fixes_the_length_of_a_door_end_seen_head_on():
     assert heading_error_deg(fit.yaw, np.pi / 2) < 2.0
 
 
+def test_points_on_part_of_a_face_leave_the_position_to_the_track_boxes():
+    """Sparse far points on 1.6 m of a long face, near one end fit a box anywhere along that
+    face; the track boxes, which show the whole container, put it where it stands."""
+    rng = np.random.default_rng(8)
+    L, W, H = SIZE_CLASSES["20ft"]
+    centre = (9.0, -6.0)
+    t = track(rng, "c3:1", centre, 0.0, "20ft", "c3")
+    face_y = centre[1] + W / 2
+    xyz = np.c_[rng.uniform(centre[0] - L / 2 + 0.8, centre[0] - L / 2 + 2.4, 40), np.full(40, face_y),
+                rng.uniform(1.8, H - 0.1, 40)] + rng.normal(0, 0.02, (40, 3))
+    fit = fit_cuboid(xyz, t.observations, 0.0, size_class="20ft")
+    assert np.linalg.norm(fit.centre[:2] - centre) < 0.15
+    assert heading_error_deg(fit.yaw, 0.0) < 2.0
+
+
 def test_estimate_yaw_modulo_90():
     rng = np.random.default_rng(2)
     for deg in (0.0, 17.0, 44.0, 71.5):

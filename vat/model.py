@@ -43,6 +43,7 @@ SIZE_CLASSES = {  # (length, width, height) m, ISO 668
     "40ft_hc": (12.192, 2.438, 2.896),
 }
 SPOT_BODY_HEIGHT = 0.52  # m: Spot's body frame above the ground while walking
+SLIDE_STEP_M = 0.25  # m: the slide along a face in fit_cuboid, finer than the refinement grid's span (0.3 m)
 
 
 @dataclass
@@ -318,6 +319,17 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     c, s = np.cos(yaw), np.sin(yaw)
     k_best, ctr_best = total(centre, yaw, size), centre
     costs = [(k_best, ctr_best)]
+    # Points on part of one face leave the box free to slide along that face: every
+    # candidate above was ranked by the points alone, so slide the winner along each axis
+    # by up to half its extent and let the 2D boxes decide too.
+    for axis, extent in ((np.array([c, s]), size[0]), (np.array([-s, c]), size[1])):
+        base = ctr_best
+        for d in np.arange(-extent / 2, extent / 2 + 1e-9, SLIDE_STEP_M):
+            ctr = base + d * axis
+            k = total(ctr, yaw, size)
+            costs.append((k, ctr))
+            if k < k_best:
+                k_best, ctr_best = k, ctr
     for step in (0.1, 0.03):
         base = ctr_best
         for du in np.arange(-3, 4) * step:
