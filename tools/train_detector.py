@@ -161,6 +161,64 @@ def random_scene(seed: int) -> dict:
             "stack_prob": float(rng.uniform(0.0, 0.5))}
 
 
+def packed_scene(seed: int) -> dict:
+    """A packed yard: a lane with a long tight row on each side, as real yards are stacked.
+    Each row stands side by side (door ends towards the lane) or end to end (long sides
+    towards it), mixed 20 ft / 40 ft / high cube with the lane-side faces in line, gaps of
+    0.05 to 0.6 m; sometimes a second row behind. The robot's views come from the lane."""
+    rng = np.random.default_rng([SEED, seed, 2])
+    lane_yaw = float(rng.uniform(0, 180))
+    c, s = np.cos(np.radians(lane_yaw)), np.sin(np.radians(lane_yaw))
+    along, across = np.array([c, s]), np.array([-s, c])
+    half = float(rng.uniform(14, 24))  # the rows' half length along the lane
+    containers = []
+    for side in (-1, 1):
+        if rng.random() < 0.1:
+            continue  # an open side now and then
+        offset = float(rng.uniform(2.5, 7.0))  # lane centre to the row's lane-side faces
+        for rank in range(1 + int(rng.random() < 0.35)):
+            doors_out = rng.random() < 0.6  # side by side, door ends towards the lane
+            gap = float(rng.uniform(0.05, 0.6))
+            a = -half + float(rng.uniform(0, 3))
+            front = offset + rank * float(rng.uniform(13.0, 16.0))
+            while a < half:
+                size = str(rng.choice(list(CONTAINER_SIZES), p=[0.45, 0.3, 0.25]))
+                L, W, _ = CONTAINER_SIZES[size]
+                along_ext, depth = (W, L) if doors_out else (L, W)
+                centre = along * (a + along_ext / 2) + across * side * (front + depth / 2)
+                yaw = lane_yaw + (90.0 if doors_out else 0.0)
+                if rng.random() > 0.08:  # an empty slot now and then
+                    containers.append({"size": size, "center": [float(v) for v in centre], "yaw_deg": float(yaw)})
+                a += along_ext + gap
+    if not containers:
+        containers.append({"size": "20ft", "center": [float(v) for v in across * 6.0], "yaw_deg": lane_yaw})
+    tag_ids = list(rng.permutation(587)[:60])
+    for i, k in enumerate(containers):
+        k["id"] = f"P{i + 1}"
+        k["color"] = _color(rng)
+        if rng.random() < 0.7:
+            k["code"] = _code(rng)
+        if rng.random() < 0.3 and tag_ids:
+            k["tag"] = {"id": int(tag_ids.pop()), "face": str(rng.choice(["left", "right", "door", "front"])),
+                        "height": float(rng.uniform(0.8, 2.0))}
+    occluders = []
+    for _ in range(rng.integers(0, 5)):
+        typ = str(rng.choice(["car", "pallet", "box", "scaffolding"]))
+        pos = along * rng.uniform(-half, half) + across * rng.choice([-1, 1]) * rng.uniform(1.6, 2.2)
+        o = {"type": typ, "center": [float(v) for v in pos], "yaw_deg": float(lane_yaw + rng.uniform(-10, 10)),
+             "color": _color(rng)}
+        if typ == "box":
+            o["size"] = [float(rng.uniform(0.6, 3.0)), float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.5, 2.5))]
+        occluders.append(o)
+    weather = str(rng.choice(["sunny", "overcast", "rain"], p=[0.45, 0.4, 0.15]))
+    return {"name": f"packed{seed:04d}", "seed": int(seed * 7 + 3), "weather": weather,
+            "ground": str(rng.choice(["asphalt", "concrete"])),
+            "sun": {"azimuth_deg": float(rng.uniform(0, 360)), "elevation_deg": float(rng.uniform(12, 70))},
+            "route": [[0, 0], [1, 0]], "containers": containers, "occluders": occluders,
+            "stack_prob": float(rng.uniform(0.0, 0.4)),
+            "lane": {"yaw_deg": lane_yaw, "half_length": half}}
+
+
 def _add_stacks(world, scene, doc, rng):
     """Stack a second container on some of the floor ones (real yards stack them)."""
     for k, c in enumerate(list(scene.containers)):
@@ -176,13 +234,14 @@ def _add_stacks(world, scene, doc, rng):
 
 
 def _render_scene(args):
-    idx, cache, views, scale = args
+    idx, cache, views, scale, layout = args
     out_dir = Path(cache) / "sim"
     if (out_dir / f"{idx:04d}_{views - 1:02d}.json").exists():
         return idx, 0
-    doc = random_scene(idx)
+    doc = packed_scene(idx) if layout == "packed" else random_scene(idx)
     rng = np.random.default_rng([SEED, idx, 1])
-    scene = parse_scene({k: v for k, v in doc.items() if k != "stack_prob"}, f"random scene {idx}")
+    lane = doc.pop("lane", None)
+    scene = parse_scene({k: v for k, v in doc.items() if k != "stack_prob"}, f"{layout} scene {idx}")
     world = build_world(scene)
     _add_stacks(world, scene, doc, rng)
     rig = spot_cam_rig(scale)
@@ -202,6 +261,14 @@ def _render_scene(args):
                 break
         look = np.arctan2(target[1] - pos[1], target[0] - pos[0])
         body_yaw = look - camera_yaw(cam) + np.radians(rng.uniform(-55, 55))
+        if lane is not None:  # walking the lane, heading along it give or take a turn
+            ly = np.radians(lane["yaw_deg"])
+            for _ in range(50):  # not inside a car or crate standing at the lane's edge
+                pos = rng.uniform(-lane["half_length"], lane["half_length"]) * np.array([np.cos(ly), np.sin(ly)]) + \
+                    rng.uniform(-0.5, 0.5) * np.array([-np.sin(ly), np.cos(ly)])
+                if all(np.linalg.norm(pos - np.array(o.center)) > 2.4 for o in scene.occluders):
+                    break
+            body_yaw = ly + np.pi * rng.integers(2) + np.radians(rng.normal(0, 20))
         R = rot_z(body_yaw) @ rot_y(np.radians(rng.normal(0, 2.0))) @ rot_x(np.radians(rng.normal(0, 2.0)))
         T_vision_body = make_T(R, [pos[0], pos[1], BODY_HEIGHT + rng.normal(0, 0.03)])
         T_vision_camera = T_vision_body @ rc.T_body_camera
@@ -228,7 +295,7 @@ def _render_scene(args):
 def cmd_render(a):
     out = Path(a.cache) / "sim"
     out.mkdir(parents=True, exist_ok=True)
-    tasks = [(i, a.cache, a.views, a.scale) for i in range(a.first, a.first + a.scenes)]
+    tasks = [(i, a.cache, a.views, a.scale, a.layout) for i in range(a.first, a.first + a.scenes)]
     t0 = time.time()
     done = 0
     ctx = mp.get_context("fork")
@@ -672,6 +739,8 @@ def main(argv=None):
     r.add_argument("--views", type=int, default=10)
     r.add_argument("--scale", type=float, default=0.4)
     r.add_argument("--workers", type=int, default=1)
+    r.add_argument("--layout", choices=["random", "packed"], default="random",
+                   help="random yards, or packed yards (tight rows along a lane, views from the lane)")
     t = sub.add_parser("train")
     t.add_argument("--cache", default="/tmp/vat_det_cache")
     t.add_argument("--photos", default=str(PHOTOS))
