@@ -19,6 +19,7 @@ identify:
   tag_size: 0.167
   box_margin: 0.1
   read_codes: true
+  min_code_char_px: 6.0
 reconstruct:
   ratio: 0.8
   frame_window: 3

@@ -68,7 +68,7 @@ def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
     monkeypatch.setattr(ident, "_crop_box", lambda box, m, w, h: box)
     monkeypatch.setattr(ident, "read_image", lambda survey, frame, cam: Image())
     monkeypatch.setattr(vat.codes, "read_codes", fake_read)
-    readings = ident._read_track_codes(None, frames, areas, IdentifyConfig(), log=lambda *a: None)
+    readings = ident._read_track_codes(_Survey(), frames, areas, IdentifyConfig(), log=lambda *a: None)
     assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 4, "differ": 4, "one": 4}
     assert [len(readings[name]) for name in script] == [2, 4, 4, 4]
 
@@ -79,3 +79,22 @@ class _Box(tuple):
         b = super().__new__(cls, (0, 0, 50, 50))
         b.key = (name, k)
         return b
+
+
+class _Survey:
+    """Just what the OCR rounds ask of a survey: the cameras' image heights."""
+    class _Rig:
+        class camera:
+            height = 100
+    cameras = {"c0": _Rig()}
+
+
+def test_ocr_skips_boxes_too_small_for_a_legible_code():
+    """ISO 6346 marks are at least 100 mm high, 1/26 of a container: a box shorter than 26
+    times the smallest legible mark holds none, unless the image edge cuts it."""
+    from vat.identify import _may_hold_code
+    assert not _may_hold_code((100, 300, 400, 450), 1080, 6.0)  # 150 px tall, inside the image
+    assert _may_hold_code((100, 300, 400, 460), 1080, 6.0)  # 160 px
+    assert _may_hold_code((100, 0, 400, 120), 1080, 6.0)  # cut by the top edge
+    assert _may_hold_code((100, 980, 400, 1080), 1080, 6.0)  # cut by the bottom edge
+    assert _may_hold_code((100, 300, 400, 310), 1080, 0.0)  # 0: every box is read

@@ -59,6 +59,12 @@ class IdentifyConfig:
     """Track boxes are enlarged by this fraction before searching them for tags."""
     read_codes: bool = True
     """Also read ISO 6346 codes (OCR, about a second per box; a track's largest boxes only)."""
+    min_code_char_px: float = 6.0
+    """OCR skips track boxes too small to hold a legible code: ISO 6346 marks are at least
+    100 mm high, 1/26 of a container's 2.59 m, so a box under 26 times this many pixels
+    tall (156 px) holds no mark this tall; boxes cut by the image's top or bottom edge are
+    always read. 0: read every box. (On the simulated thesis survey the smallest box a
+    code was read from was 196 px tall.)"""
 
 
 @dataclass

@@ -32,11 +32,25 @@ OCR_FRAMES_PER_TRACK = 4
 each OCR pass costs far more than a tag search."""
 
 
+CODE_MARK_SHARE = 0.100 / 2.591
+"""ISO 6346's smallest mark height (100 mm) over a container's height (2.591 m, the
+standard box; a high cube's 2.896 m makes the share smaller, so the test stays safe)."""
+
+
 def _crop_box(box, margin, w, h):
     x1, y1, x2, y2 = box
     mw, mh = (x2 - x1) * margin, (y2 - y1) * margin
     return (int(max(0, np.floor(x1 - mw))), int(max(0, np.floor(y1 - mh))),
             int(min(w, np.ceil(x2 + mw))), int(min(h, np.ceil(y2 + mh))))
+
+
+def _may_hold_code(box, image_height: int, min_char_px: float) -> bool:
+    """Whether a track box is tall enough for a legible ISO 6346 mark (at least
+    ``CODE_MARK_SHARE`` of the container's height, at least ``min_char_px`` pixels), or is
+    cut by the image's top or bottom edge (then its height says nothing)."""
+    y1, y2 = box[1], box[3]
+    return (min_char_px <= 0 or (y2 - y1) * CODE_MARK_SHARE >= min_char_px
+            or y1 <= 1 or y2 >= image_height - 1)
 
 
 def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
@@ -46,8 +60,10 @@ def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
     (a code is often legible only in some views: on the thesis survey B2's code was read
     in its third and fourth boxes only)."""
     from .codes import read_codes
-    todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]]
+    todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]
+                   if _may_hold_code(box, survey.cameras[cam].camera.height, cfg.min_code_char_px)]
             for name, lst in areas.items()}
+    todo = {name: boxes for name, boxes in todo.items() if boxes}
     readings: dict[str, list] = defaultdict(list)
     firm: set[str] = set()  # tracks whose first two boxes agree on a code
     t0, n_read = time.time(), 0
