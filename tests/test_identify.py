@@ -54,7 +54,7 @@ def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
         name, k = roi.key  # which track's k-th biggest box is read
         calls.append(name)
         code = script[name][k]
-        return [{"code": code, "confidence": 0.9}] if code else []
+        return [{"code": code, "confidence": 0.9, "box": [10, 10, 40, 20]}] if code else []
 
     class Frame:
         def __init__(self, i):
@@ -98,3 +98,14 @@ def test_ocr_skips_boxes_too_small_for_a_legible_code():
     assert _may_hold_code((100, 0, 400, 120), 1080, 6.0)  # cut by the top edge
     assert _may_hold_code((100, 980, 400, 1080), 1080, 6.0)  # cut by the bottom edge
     assert _may_hold_code((100, 300, 400, 310), 1080, 0.0)  # 0: every box is read
+
+
+def test_a_mark_counts_only_with_its_centre_in_the_track_box():
+    """Tags and codes are searched in the box grown by a margin, so that one cut by the
+    box edge stays whole; one whose centre lies in the margin belongs to the neighbour."""
+    from vat.identify import _centre_in_box
+    box = (100, 100, 300, 200)
+    assert _centre_in_box([[280, 150], [320, 150], [320, 180], [280, 180]], box)  # cut by the edge, centre inside
+    assert not _centre_in_box([[305, 150], [330, 150], [330, 180], [305, 180]], box)  # in the margin
+    assert _centre_in_box([120, 110, 200, 130], box)  # a code's box
+    assert not _centre_in_box([60, 110, 95, 130], box)

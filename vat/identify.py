@@ -44,6 +44,16 @@ def _crop_box(box, margin, w, h):
             int(min(w, np.ceil(x2 + mw))), int(min(h, np.ceil(y2 + mh))))
 
 
+def _centre_in_box(mark, box) -> bool:
+    """Whether a mark (tag corners (4, 2), or a code's [x0, y0, x1, y1]) has its centre in
+    the track box itself, not only in the margin it is searched with: the margin keeps a
+    mark cut by the box edge whole, but a mark whose centre lies outside is painted on
+    whatever stands next to the container (in a tight row, the neighbour's tag or code)."""
+    m = np.asarray(mark, dtype=np.float64)
+    cx, cy = m.reshape(-1, 2).mean(axis=0) if m.ndim == 2 else ((m[0] + m[2]) / 2, (m[1] + m[3]) / 2)
+    return bool(box[0] <= cx <= box[2] and box[1] <= cy <= box[3])
+
+
 def _may_hold_code(box, image_height: int, min_char_px: float) -> bool:
     """Whether a track box is tall enough for a legible ISO 6346 mark (at least
     ``CODE_MARK_SHARE`` of the container's height, at least ``min_char_px`` pixels), or is
@@ -78,7 +88,8 @@ def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
             if img_key != (fi, cam):
                 img_key, img = (fi, cam), read_image(survey, frames[fi], cam)
             h, w = img.shape[:2]
-            readings[name].append(read_codes(img, roi=_crop_box(box, cfg.box_margin, w, h)))
+            found = read_codes(img, roi=_crop_box(box, cfg.box_margin, w, h))
+            readings[name].append([c for c in found if _centre_in_box(c["box"], box)])
             n_read += 1
     log(f"identify: OCR read {n_read} track boxes of {len(todo)} tracks in {time.time() - t0:.0f} s")
     return readings
@@ -123,7 +134,9 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
             crop = img[y0:y1, x0:x1]
             n_crops += 1
             for t in detect_tags(crop, cfg.family):
-                corners = t["corners"] + [x0, y0]  # found in the enlarged box: it counts
+                corners = t["corners"] + [x0, y0]
+                if not _centre_in_box(corners, box):
+                    continue  # the margin is for a tag cut by the box edge, not a neighbour's
                 try:
                     T_camera_tag, err = tag_pose(corners, rc.camera.K, rc.camera.D, cfg.tag_size, fisheye=True)
                 except ValueError:
