@@ -198,3 +198,20 @@ def test_sphere_mode_in_build_models():
     tracks[0].xyz = d / np.linalg.norm(d, axis=1, keepdims=True) * 1.3 + [5, 5.8, 1.5]
     models = build_models(tracks, 0.0, ModelConfig(kind="sphere"), log=lambda *a: None)
     assert len(models) == 1 and models[0]["radius"] == pytest.approx(1.3, abs=0.05)
+
+
+def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
+    """A track keeps the points inside its boxes in four of five frames (a tight row's
+    neighbour strip is inside in about half); a sparse far track falls back to half."""
+    import vat.model as M
+    rng = np.random.default_rng(3)
+    dense = rng.uniform([0, 0, 0.5], [2.4, 0.05, 2.5], (200, 3))  # one door end, 200 points
+    strip = rng.uniform([2.6, 0, 0.5], [3.0, 0.05, 2.5], (40, 3))  # the neighbour's edge
+    share = np.r_[np.full(200, 0.95), np.full(40, 0.6)]
+    monkeypatch.setattr(M, "inside_track_boxes", lambda xyz, obs, min_share=0.5: share[:len(xyz)] >= min_share)
+    t = TrackCloud("c1:1", np.concatenate([dense, strip]), np.arange(240), [])
+    own = M._own_points(t, 0.0, 20)
+    assert len(own) <= 200 and (own[:, 0] < 2.5).all()  # the strip is gone
+    t_sparse = TrackCloud("c1:2", np.concatenate([dense[:15], strip[:10]]), np.arange(25), [])
+    share = np.r_[np.full(15, 0.95), np.full(10, 0.6)]
+    assert len(M._own_points(t_sparse, 0.0, 20)) > 15  # too few at the strict bar: half it is

@@ -113,6 +113,17 @@ def inside_track_boxes(xyz: np.ndarray, observations: list, min_share: float = 0
     return (seen == 0) | (inside >= min_share * seen)
 
 
+def _own_points(t: "TrackCloud", ground_z: float, min_points: int) -> np.ndarray:
+    """The track's cleaned points that lie inside its own boxes in four of five frames; a
+    track whose object (DBSCAN's largest cluster) falls short of ``min_points`` at that
+    bar (a far container's sparse face) keeps those inside in half of them."""
+    strict = clean_points(t.xyz[inside_track_boxes(t.xyz, t.observations, min_share=0.8)], ground_z)
+    parts = split_objects(strict)
+    if parts and len(parts[0]) >= min_points:
+        return strict
+    return clean_points(t.xyz[inside_track_boxes(t.xyz, t.observations, min_share=0.5)], ground_z)
+
+
 def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> list[np.ndarray]:
     """DBSCAN clusters (Open3D) of a cloud that may hold more than one object, largest first."""
     import open3d as o3d
@@ -588,7 +599,7 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
-    cleaned = [clean_points(t.xyz[inside_track_boxes(t.xyz, t.observations)], ground_z) for t in tracks]
+    cleaned = [_own_points(t, ground_z, cfg.cuboid_min_points) for t in tracks]
     if cfg.kind == "sphere":
         clouds = []
         for x in cleaned:
