@@ -215,3 +215,17 @@ def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
     t_sparse = TrackCloud("c1:2", np.concatenate([dense[:15], strip[:10]]), np.arange(25), [])
     share = np.r_[np.full(15, 0.95), np.full(10, 0.6)]
     assert len(M._own_points(t_sparse, 0.0, 20)) > 15  # too few at the strict bar: half it is
+
+
+def test_a_model_nothing_places_or_names_is_dropped(monkeypatch):
+    """A model whose cost stays flat over more than half a container's width, with no tag
+    and no firm code, is clutter (a pallet stack beside a container): it is dropped; the
+    same model with a tag is kept, since that container exists wherever it stands."""
+    import vat.model as M
+    rng = np.random.default_rng(4)
+    size = SIZE_CLASSES["20ft"]
+    for unc, tag, kept in ((2.0, None, 0), (2.0, 7, 1), (0.2, None, 1)):
+        fit = M.Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, unc, 60)
+        monkeypatch.setattr(M, "fit_cuboid", lambda *a, **k: fit)
+        t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.5], [8, 3.85, 2.5], (400, 3)), np.arange(400), [], tag_id=tag)
+        assert len(build_models([t], 0.0, ModelConfig())) == kept

@@ -636,6 +636,9 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     fitted = _absorb_supported(fitted, tracks, fit_group)
     models = []
     for g, fit, _ in fitted:
+        unplaced = max(fit.uncertainty_m, fit.residual_m) > fit.size[1] / 2
+        if unplaced and _group_identity(tracks, g) == [None, None]:
+            continue  # nothing fixes where it stands, and nothing says which container it is
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
     return models
