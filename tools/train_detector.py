@@ -99,6 +99,29 @@ def _color(rng):
     return [int(v) for v in rng.integers(0, 256, 3)]
 
 
+def _scene_doc(name, seed, rng, containers, occluders, max_stack_prob):
+    """A scene document with random weather (sunny 45 %, overcast 40 %, rain 15 %), ground,
+    sun and stacking share; the route is a stub (views are placed, not walked)."""
+    weather = str(rng.choice(["sunny", "overcast", "rain"], p=[0.45, 0.4, 0.15]))
+    return {"name": name, "seed": seed, "weather": weather,
+            "ground": str(rng.choice(["asphalt", "concrete"])),
+            "sun": {"azimuth_deg": float(rng.uniform(0, 360)), "elevation_deg": float(rng.uniform(12, 70))},
+            "route": [[0, 0], [1, 0]], "containers": containers, "occluders": occluders,
+            "stack_prob": float(rng.uniform(0.0, max_stack_prob))}
+
+
+def _mark(containers, prefix, rng, tag_ids, tag_prob):
+    """IDs, colours, ISO codes (70 %) and AprilTags (``tag_prob``) for a scene's containers."""
+    for i, c in enumerate(containers):
+        c["id"] = f"{prefix}{i + 1}"
+        c["color"] = _color(rng)
+        if rng.random() < 0.7:
+            c["code"] = _code(rng)
+        if rng.random() < tag_prob and tag_ids:
+            c["tag"] = {"id": int(tag_ids.pop()), "face": str(rng.choice(["left", "right", "door", "front"])),
+                        "height": float(rng.uniform(0.8, 2.0))}
+
+
 def random_scene(seed: int) -> dict:
     """A random yard: rows of containers side by side, loose containers, occluders, sheds."""
     rng = np.random.default_rng([SEED, seed])
@@ -134,14 +157,7 @@ def random_scene(seed: int) -> dict:
             containers.append({"size": str(size), "center": [float(x), float(y)], "yaw_deg": float(rng.uniform(0, 180))})
     if not containers:
         containers.append({"size": "20ft", "center": [6.0, 4.0], "yaw_deg": 0.0})
-    for i, c in enumerate(containers):
-        c["id"] = f"K{i + 1}"
-        c["color"] = _color(rng)
-        if rng.random() < 0.7:
-            c["code"] = _code(rng)
-        if rng.random() < 0.4 and tag_ids:
-            c["tag"] = {"id": int(tag_ids.pop()), "face": str(rng.choice(["left", "right", "door", "front"])),
-                        "height": float(rng.uniform(0.8, 2.0))}
+    _mark(containers, "K", rng, tag_ids, tag_prob=0.4)
     for _ in range(rng.integers(2, 10)):
         typ = rng.choice(["car", "car", "pallet", "scaffolding", "box", "box", "box"])
         x, y = rng.uniform(-24, 24, 2)
@@ -153,12 +169,7 @@ def random_scene(seed: int) -> dict:
         if typ == "box":  # sheds, crates, cabins: boxes that are not containers
             o["size"] = [float(rng.uniform(0.6, 5.0)), float(rng.uniform(0.6, 3.0)), float(rng.uniform(0.5, 3.2))]
         occluders.append(o)
-    weather = str(rng.choice(["sunny", "overcast", "rain"], p=[0.45, 0.4, 0.15]))
-    return {"name": f"train{seed:04d}", "seed": int(seed * 7 + 1), "weather": weather,
-            "ground": str(rng.choice(["asphalt", "concrete"])),
-            "sun": {"azimuth_deg": float(rng.uniform(0, 360)), "elevation_deg": float(rng.uniform(12, 70))},
-            "route": [[0, 0], [1, 0]], "containers": containers, "occluders": occluders,
-            "stack_prob": float(rng.uniform(0.0, 0.5))}
+    return _scene_doc(f"train{seed:04d}", int(seed * 7 + 1), rng, containers, occluders, max_stack_prob=0.5)
 
 
 def packed_scene(seed: int) -> dict:
@@ -193,14 +204,7 @@ def packed_scene(seed: int) -> dict:
     if not containers:
         containers.append({"size": "20ft", "center": [float(v) for v in across * 6.0], "yaw_deg": lane_yaw})
     tag_ids = list(rng.permutation(587)[:60])
-    for i, k in enumerate(containers):
-        k["id"] = f"P{i + 1}"
-        k["color"] = _color(rng)
-        if rng.random() < 0.7:
-            k["code"] = _code(rng)
-        if rng.random() < 0.3 and tag_ids:
-            k["tag"] = {"id": int(tag_ids.pop()), "face": str(rng.choice(["left", "right", "door", "front"])),
-                        "height": float(rng.uniform(0.8, 2.0))}
+    _mark(containers, "P", rng, tag_ids, tag_prob=0.3)
     occluders = []
     for _ in range(rng.integers(0, 5)):
         typ = str(rng.choice(["car", "pallet", "box", "scaffolding"]))
@@ -210,13 +214,9 @@ def packed_scene(seed: int) -> dict:
         if typ == "box":
             o["size"] = [float(rng.uniform(0.6, 3.0)), float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.5, 2.5))]
         occluders.append(o)
-    weather = str(rng.choice(["sunny", "overcast", "rain"], p=[0.45, 0.4, 0.15]))
-    return {"name": f"packed{seed:04d}", "seed": int(seed * 7 + 3), "weather": weather,
-            "ground": str(rng.choice(["asphalt", "concrete"])),
-            "sun": {"azimuth_deg": float(rng.uniform(0, 360)), "elevation_deg": float(rng.uniform(12, 70))},
-            "route": [[0, 0], [1, 0]], "containers": containers, "occluders": occluders,
-            "stack_prob": float(rng.uniform(0.0, 0.4)),
-            "lane": {"yaw_deg": lane_yaw, "half_length": half}}
+    doc = _scene_doc(f"packed{seed:04d}", int(seed * 7 + 3), rng, containers, occluders, max_stack_prob=0.4)
+    doc["lane"] = {"yaw_deg": lane_yaw, "half_length": half}
+    return doc
 
 
 def _add_stacks(world, scene, doc, rng):
