@@ -208,13 +208,13 @@ def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
     dense = rng.uniform([0, 0, 0.5], [2.4, 0.05, 2.5], (200, 3))  # one door end, 200 points
     strip = rng.uniform([2.6, 0, 0.5], [3.0, 0.05, 2.5], (40, 3))  # the neighbour's edge
     share = np.r_[np.full(200, 0.95), np.full(40, 0.6)]
-    monkeypatch.setattr(M, "inside_track_boxes", lambda xyz, obs, min_share=0.5: share[:len(xyz)] >= min_share)
+    monkeypatch.setattr(M, "_inside_box_masks", lambda xyz, obs, shares: [share[:len(xyz)] >= s for s in shares])
     t = TrackCloud("c1:1", np.concatenate([dense, strip]), np.arange(240), [])
-    own = M._own_points(t, 0.0, 20)
+    own, _ = M._own_points(t, 0.0, 20)
     assert len(own) <= 200 and (own[:, 0] < 2.5).all()  # the strip is gone
     t_sparse = TrackCloud("c1:2", np.concatenate([dense[:15], strip[:10]]), np.arange(25), [])
     share = np.r_[np.full(15, 0.95), np.full(10, 0.6)]
-    assert len(M._own_points(t_sparse, 0.0, 20)) > 15  # too few at the strict bar: half it is
+    assert len(M._own_points(t_sparse, 0.0, 20)[0]) > 15  # too few at the strict bar: half it is
 
 
 def test_a_model_nothing_places_or_names_is_dropped(monkeypatch):

@@ -24,6 +24,7 @@ import numpy as np
 
 from .config import IdentifyConfig
 from .io import write_json
+from .model import SIZE_CLASSES
 from .mot import read_mot
 from .survey import load_survey, read_image
 
@@ -32,7 +33,7 @@ OCR_FRAMES_PER_TRACK = 4
 each OCR pass costs far more than a tag search."""
 
 
-CODE_MARK_SHARE = 0.100 / 2.591
+CODE_MARK_SHARE = 0.100 / SIZE_CLASSES["20ft"][2]
 """ISO 6346's smallest mark height (100 mm) over a container's height (2.591 m, the
 standard box; a high cube's 2.896 m makes the share smaller, so the test stays safe)."""
 

@@ -98,8 +98,13 @@ def inside_track_boxes(xyz: np.ndarray, observations: list, min_share: float = 0
     from slightly enlarged boxes, so a track's cloud also holds a strip of whatever stands
     next to its container (the neighbour 0.25 m away in a tight row); those points lie
     outside the box in nearly every frame."""
+    return _inside_box_masks(xyz, observations, (min_share,), max_obs)[0]
+
+
+def _inside_box_masks(xyz: np.ndarray, observations: list, shares, max_obs: int = 24) -> list[np.ndarray]:
+    """``inside_track_boxes`` for several shares from one projection of the points."""
     if not len(xyz) or not observations:
-        return np.ones(len(xyz), bool)
+        return [np.ones(len(xyz), bool) for _ in shares]
     obs = observations[:: max(1, len(observations) // max_obs)]
     inside = np.zeros(len(xyz), int)
     seen = np.zeros(len(xyz), int)
@@ -110,18 +115,21 @@ def inside_track_boxes(xyz: np.ndarray, observations: list, min_share: float = 0
         inb = in_img & (uv[:, 0] >= x1) & (uv[:, 0] <= x2) & (uv[:, 1] >= y1) & (uv[:, 1] <= y2)
         seen += in_img
         inside += inb
-    return (seen == 0) | (inside >= min_share * seen)
+    return [(seen == 0) | (inside >= share * seen) for share in shares]
 
 
-def _own_points(t: "TrackCloud", ground_z: float, min_points: int) -> np.ndarray:
-    """The track's cleaned points that lie inside its own boxes in four of five frames; a
-    track whose object (DBSCAN's largest cluster) falls short of ``min_points`` at that
-    bar (a far container's sparse face) keeps those inside in half of them."""
-    strict = clean_points(t.xyz[inside_track_boxes(t.xyz, t.observations, min_share=0.8)], ground_z)
+def _own_points(t: "TrackCloud", ground_z: float, min_points: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The track's cleaned points that lie inside its own boxes in four of five frames, and
+    their DBSCAN clusters (``split_objects``, largest first); a track whose object (the
+    largest cluster) falls short of ``min_points`` at that bar (a far container's sparse
+    face) keeps those inside in half of them."""
+    strict_mask, half_mask = _inside_box_masks(t.xyz, t.observations, (0.8, 0.5))
+    strict = clean_points(t.xyz[strict_mask], ground_z)
     parts = split_objects(strict)
     if parts and len(parts[0]) >= min_points:
-        return strict
-    return clean_points(t.xyz[inside_track_boxes(t.xyz, t.observations, min_share=0.5)], ground_z)
+        return strict, parts
+    half = clean_points(t.xyz[half_mask], ground_z)
+    return half, split_objects(half)
 
 
 def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> list[np.ndarray]:
@@ -262,6 +270,11 @@ class Cuboid:
     residual_m: float
     uncertainty_m: float
     n_points: int
+
+    @property
+    def reported_uncertainty_m(self) -> float:
+        """What the inventory reports: the position's spread, at least the fit's residual."""
+        return max(self.uncertainty_m, self.residual_m)
 
     def footprint(self) -> np.ndarray:
         return footprint(self.centre[:2], self.size[0], self.size[1], self.yaw)
@@ -599,11 +612,11 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
-    cleaned = [_own_points(t, ground_z, cfg.cuboid_min_points) for t in tracks]
+    own = [_own_points(t, ground_z, cfg.cuboid_min_points) for t in tracks]
+    cleaned = [xyz for xyz, _ in own]
     if cfg.kind == "sphere":
         clouds = []
-        for x in cleaned:
-            parts = split_objects(x)
+        for x, parts in own:
             clouds.append(parts[0] if parts else x[:0])
         out = []
         for s, idx in merge_spheres(clouds, cfg):
@@ -613,8 +626,7 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     if cfg.kind != "cuboid":
         raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
     fits, mains = [], []
-    for t, xyz in zip(tracks, cleaned):
-        parts = split_objects(xyz)
+    for t, (xyz, parts) in zip(tracks, own):
         mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
         fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
@@ -636,7 +648,7 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     fitted = _absorb_supported(fitted, tracks, fit_group)
     models = []
     for g, fit, _ in fitted:
-        unplaced = max(fit.uncertainty_m, fit.residual_m) > fit.size[1] / 2
+        unplaced = fit.reported_uncertainty_m > fit.size[1] / 2
         if unplaced and _group_identity(tracks, g) == [None, None]:
             continue  # nothing fixes where it stands, and nothing says which container it is
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
@@ -710,7 +722,7 @@ def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> 
     if fit is not None:
         d["footprint"] = fit.footprint().round(4).tolist()
         d["size"] = [float(v) for v in fit.size]
-        d["uncertainty_m"] = round(max(fit.uncertainty_m, fit.residual_m), 3)
+        d["uncertainty_m"] = round(fit.reported_uncertainty_m, 3)
     return d
 
 
