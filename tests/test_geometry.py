@@ -118,3 +118,13 @@ def test_heading_error_symmetry():
 def test_box_corners():
     C = box_corners([1, 2, 0], (6.0, 2.0, 3.0), np.radians(90))
     assert np.allclose(C.min(axis=0), [0, -1, 0]) and np.allclose(C.max(axis=0), [2, 5, 3])
+
+
+def test_footprint_overlap_area():
+    from vat.geometry import convex_overlap_area, footprint
+    a = footprint([0, 0], 6.0, 2.0, 0.0)
+    assert convex_overlap_area(a, a) == pytest.approx(12.0)
+    assert convex_overlap_area(a, footprint([1, 0], 6.0, 2.0, 0.0)) == pytest.approx(10.0)
+    assert convex_overlap_area(a, footprint([0, 0], 6.0, 2.0, np.pi / 2)) == pytest.approx(4.0)  # a cross
+    assert convex_overlap_area(a, footprint([6.3, 0], 6.0, 2.0, 0.0)) == 0.0
+    assert convex_overlap_area(a, footprint([0, 0], 1.0, 1.0, np.pi / 4)) == pytest.approx(1.0)  # inside

@@ -229,3 +229,117 @@ def test_a_model_nothing_places_or_names_is_dropped(monkeypatch):
         monkeypatch.setattr(M, "fit_cuboid", lambda *a, **k: fit)
         t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.5], [8, 3.85, 2.5], (400, 3)), np.arange(400), [], tag_id=tag)
         assert len(build_models([t], 0.0, ModelConfig())) == kept
+
+
+def _door_end_only(rng, x0, door_y=4.0, strip=0.45):
+    """A 20 ft container in a tight row seen only by its door end: the track boxes are the
+    door end's image (its sides are hidden by the neighbours), its points lie on that one
+    wall plus a strip of the neighbour's door end in the same plane."""
+    L, W, H = SIZE_CLASSES["20ft"]
+    t = track(rng, "c1:2", (x0, door_y + L / 2), np.pi / 2, "20ft", "c1", xs=np.arange(0, 18, 0.6))
+    # the detector's box takes the strip in too
+    door = box_corners([x0 + strip / 2, door_y, 0], (0.01, W + strip, H), np.pi / 2)
+    for ob in t.observations:
+        ob.box = _projected_box(ob, door)
+    t.observations = [ob for ob in t.observations if ob.box is not None]
+    t.xyz = np.c_[rng.uniform(x0 - W / 2, x0 + W / 2 + strip, 300), np.full(300, door_y),
+                  rng.uniform(1.7, H - 0.05, 300)] + rng.normal(0, 0.02, (300, 3))
+    t.point_ids = np.arange(len(t.xyz))
+    return t
+
+
+def test_a_door_end_kept_out_of_its_neighbours_stands_between_them():
+    """One wall fits a long side as well as a door end, and the oblique frames, where the
+    neighbours hide the sides, favour the long side; the neighbours' footprints, which a
+    container cannot stand in, leave only the door end between them."""
+    from vat.geometry import footprint
+    rng = np.random.default_rng(1)
+    L, W, H = SIZE_CLASSES["20ft"]
+    L40 = SIZE_CLASSES["40ft"][0]
+    t = _door_end_only(rng, 6.6)
+    free = fit_cuboid(t.xyz, t.observations, 0.0, size_class="20ft")
+    assert heading_error_deg(free.yaw, 0.0) < 2.0  # lying along the row: what the wall alone says
+    neighbours = [footprint((6.6 + d * (W + 0.25), 4.0 + L40 / 2), L40, W, np.pi / 2) for d in (-1, 1)]
+    fit = fit_cuboid(t.xyz, t.observations, 0.0, size_class="20ft", avoid=neighbours)
+    assert heading_error_deg(fit.yaw, np.pi / 2) < 2.0
+    assert np.linalg.norm(fit.centre[:2] - (6.6, 4.0 + L / 2)) < 0.35
+
+
+def test_models_standing_inside_each_other_are_separated():
+    """The door end between two 40 ft neighbours (different tags: never merged) first fits
+    lying across both; build_models refits it clear of them."""
+    rng = np.random.default_rng(2)
+    L, W, H = SIZE_CLASSES["20ft"]
+    L40 = SIZE_CLASSES["40ft"][0]
+    mid = _door_end_only(rng, 6.6)
+    mid.tag_id, mid.size_type, mid.size_type_votes = 2, "22G1", {"22G1": 2}
+    sides = []
+    for k, d in ((1, -1), (3, 1)):
+        s = track(rng, f"c1:{k}", (6.6 + d * (W + 0.25), 4.0 + L40 / 2), np.pi / 2, "40ft", "c1",
+                  xs=np.arange(0, 18, 0.6))
+        s.tag_id, s.size_type, s.size_type_votes = k, "42G1", {"42G1": 2}
+        sides.append(s)
+    models = build_models([sides[0], mid, sides[1]], 0.0, ModelConfig(), log=lambda *a: None)
+    assert sorted(m["tag_id"] for m in models) == [1, 2, 3]
+    m = next(m for m in models if m["tag_id"] == 2)
+    assert m["size_class"] == "20ft" and heading_error_deg(np.radians(m["heading_deg"]), np.pi / 2) < 2.0
+    assert np.linalg.norm(np.array(m["center"][:2]) - (6.6, 4.0 + L / 2)) < 0.35
+
+
+def _box_track(name, boxes):
+    """A track with only 2D boxes: {frame: (x1, y1, x2, y2)}."""
+    obs = [Observation(RIG["c1"].camera, np.eye(4), np.array(b, float), np.zeros(3)) for b in boxes.values()]
+    return TrackCloud(name, np.zeros((0, 3)), np.zeros(0, int), obs, frames=list(boxes))
+
+
+def test_tracks_seen_side_by_side_in_one_camera_are_apart():
+    from vat.model import seen_apart
+    left = _box_track("c1:1", {f: (100 + 10 * f, 200, 400 + 10 * f, 500) for f in range(5)})
+    right = _box_track("c1:2", {f: (405 + 10 * f, 200, 700 + 10 * f, 500) for f in range(2, 8)})  # touching
+    part = _box_track("c1:3", {f: (150 + 10 * f, 250, 300 + 10 * f, 450) for f in range(5)})  # inside left
+    once = _box_track("c1:4", {4: (800, 200, 900, 500)})  # one frame together: no evidence
+    other_cam = _box_track("c2:5", {f: (405 + 10 * f, 200, 700 + 10 * f, 500) for f in range(5)})
+    assert seen_apart([left, right, part, once, other_cam]) == {(0, 1), (1, 2)}
+
+
+def test_a_chain_of_overlapping_fits_does_not_join_tracks_seen_apart():
+    """Rows standing end to end: a box that spans two neighbours overlaps both fits, and
+    grouping is transitive; the two neighbours' own tracks were seen apart."""
+    from vat.model import Cuboid, group_tracks
+    size20, size40 = SIZE_CLASSES["20ft"], SIZE_CLASSES["40ft"]
+    fits = [Cuboid(np.array([3.0, 0, 1.3]), 0.0, "20ft", size20, 0.0, 0.5, 0.01, 0.1, 500),
+            Cuboid(np.array([6.2, 0, 1.3]), 0.0, "40ft", size40, 0.0, 0.9, 0.01, 1.0, 300),  # spans both
+            Cuboid(np.array([9.4, 0, 1.3]), 0.0, "20ft", size20, 0.0, 0.5, 0.01, 0.1, 500)]
+    tracks = [TrackCloud(f"c1:{k}", np.zeros((0, 3)), np.zeros(0, int), []) for k in range(3)]
+    assert sorted(map(sorted, group_tracks(tracks, fits))) == [[0, 1, 2]]
+    groups = group_tracks(tracks, fits, apart={(0, 2)})
+    assert len(groups) == 2 and not any(0 in g and 2 in g for g in groups)
+
+
+def test_firm_identities_and_the_size_class_most_tracks_read():
+    from vat.model import _size_hint
+    t = TrackCloud("c1:1", np.zeros((0, 3)), np.zeros(0, int), [], tag_id=24, tag_votes={24: 1})
+    assert t.firm_tag is None  # one frame's tag can be a neighbour's, caught by a spanning box
+    t.tag_votes = {24: 3}
+    assert t.firm_tag == 24
+    assert TrackCloud("c1:2", np.zeros((0, 3)), np.zeros(0, int), [], tag_id=5).firm_tag == 5  # no counts given
+
+    def reads(st, n):
+        return TrackCloud("c1:3", np.zeros((0, 3)), np.zeros(0, int), [], size_type=st, size_type_votes={st: n})
+    assert reads("42G1", 1).firm_size_type is None and reads("42G1", 2).firm_size_type == "42G1"
+    assert _size_hint([reads("45G1", 2), reads("45G1", 2), reads("42G1", 2)]) == "40ft_hc"  # the majority
+    assert _size_hint([reads("45G1", 2), reads("42G1", 2)]) is None  # a tie fixes nothing
+    assert _size_hint([reads("22G1", 1), reads("42G1", 2)]) == "40ft"  # the firm read only
+
+
+def test_a_model_lower_than_any_container_is_dropped(monkeypatch):
+    """Points that stay below 60 % of a container's height are a car or a pallet stack,
+    whatever tag a box around them caught."""
+    import vat.model as M
+    rng = np.random.default_rng(5)
+    size = SIZE_CLASSES["20ft"]
+    fit = M.Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, 0.2, 60)
+    monkeypatch.setattr(M, "fit_cuboid", lambda *a, **k: fit)
+    for top, kept in ((1.2, 0), (2.5, 1)):
+        t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.3], [8, 3.85, top], (400, 3)), np.arange(400), [], tag_id=7)
+        assert len(build_models([t], 0.0, ModelConfig(), log=lambda *a: None)) == kept

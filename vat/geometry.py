@@ -273,6 +273,33 @@ def footprint(center_xy, length, width, yaw) -> np.ndarray:
     return box_corners([center_xy[0], center_xy[1], 0.0], (length, width, 0.0), yaw)[:4, :2]
 
 
+def convex_overlap_area(a, b) -> float:
+    """Area (m^2) of the intersection of two convex polygons ((N, 2) vertices,
+    counter-clockwise, e.g. footprints): ``a`` clipped by each edge of ``b``."""
+    out = [np.asarray(p, float) for p in a]
+    b = np.asarray(b, float)
+    for i in range(len(b)):
+        if not out:
+            return 0.0
+        p0, p1 = b[i], b[(i + 1) % len(b)]
+        e = p1 - p0
+
+        def side(q):
+            return e[0] * (q[1] - p0[1]) - e[1] * (q[0] - p0[0])  # > 0: left of the edge, inside
+        inp, out = out, []
+        for k in range(len(inp)):
+            cur, nxt = inp[k], inp[(k + 1) % len(inp)]
+            sc, sn = side(cur), side(nxt)
+            if sc >= 0:
+                out.append(cur)
+            if (sc >= 0) != (sn >= 0):
+                out.append(cur + (nxt - cur) * (sc / (sc - sn)))
+    if len(out) < 3:
+        return 0.0
+    P = np.array(out)
+    return float(0.5 * abs(np.dot(P[:, 0], np.roll(P[:, 1], -1)) - np.dot(P[:, 1], np.roll(P[:, 0], -1))))
+
+
 def heading_error_deg(yaw_a, yaw_b, symmetry_deg=180.0) -> float:
     """Smallest angle between two headings, modulo the object's symmetry (a container
     looks the same turned by 180 degrees)."""

@@ -18,9 +18,11 @@ Two model kinds (``ModelConfig.kind``):
   greedily while the overlap P = V_intersection / min(V1, V2) exceeds 0.20 (eqs. 3.6-3.11).
 
 Merging cuboids: two track models are one container when their footprints overlap
-strongly; never when they carry different identities (tag ID or ISO 6346 code).
-Neighbours in a tight row do not overlap, so they stay apart.  (Shared 3D points are no
-evidence on their own: a keypoint inside two overlapping track boxes belongs to both.)
+strongly; never when they carry different identities (tag ID or ISO 6346 code), nor when
+one camera saw their tracks side by side at the same time.  Neighbours in a tight row do
+not overlap, so they stay apart.  (Shared 3D points are no evidence on their own: a
+keypoint inside two overlapping track boxes belongs to both.)  Models left standing inside
+one another are refitted clear of each other: two containers cannot stand in one place.
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ import numpy as np
 
 from .config import ModelConfig
 from .errors import VatError
-from .geometry import FisheyeCamera, box_corners, footprint, invert_T, transform_points
+from .geometry import FisheyeCamera, box_corners, convex_overlap_area, footprint, invert_T, transform_points
 from .io import write_json
 
 SIZE_CLASSES = {  # (length, width, height) m, ISO 668
@@ -44,6 +46,18 @@ SIZE_CLASSES = {  # (length, width, height) m, ISO 668
 }
 SPOT_BODY_HEIGHT = 0.52  # m: Spot's body frame above the ground while walking
 SLIDE_STEP_M = 0.25  # m: the slide along a face in fit_cuboid, finer than the refinement grid's span (0.3 m)
+# Two containers on the ground cannot stand in one place.  Fitted footprints of neighbours
+# in a tight row (0.25 m apart) may overlap by their position noise, a few per cent of the
+# smaller one; beyond that, each further share of overlap costs AVOID_WEIGHT (the fit
+# cost's scale is about 1, so a model takes a clearly worse fit rather than stand inside
+# another).
+OVERLAP_TOLERANCE = 0.05
+AVOID_WEIGHT = 10.0
+MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's whole scale found no other place
+# A container's walls rise to its roof, 2.59 m, and a camera on the ground sees their top
+# edge; points that stay below 60 % of that (1.55 m) belong to something lower than any
+# container: a car (about 1.5 m), a stack of pallets.
+MIN_HEIGHT_SHARE = 0.6
 
 
 @dataclass
@@ -62,10 +76,12 @@ class TrackCloud:
     point_ids: np.ndarray
     observations: list = field(default_factory=list)
     tag_id: int | None = None
+    tag_votes: dict = field(default_factory=dict)  # tag ID -> frames it was detected in
     iso_code: str | None = None
     code_votes: dict = field(default_factory=dict)  # ISO 6346 code -> frames that read it
     frames: list = field(default_factory=list)
     size_type: str | None = None  # ISO 6346 size-type code read under the code ("42G1")
+    size_type_votes: dict = field(default_factory=dict)  # size-type code -> frames that read it
 
     @property
     def strong_code(self) -> str | None:
@@ -75,6 +91,21 @@ class TrackCloud:
             return None
         code, n = max(self.code_votes.items(), key=lambda kv: (kv[1], kv[0]))
         return code if n >= 2 else None
+
+    @property
+    def firm_tag(self) -> int | None:
+        """The tag ID, when detected in at least two frames (as ``strong_code``; without
+        vote counts, the tag as given): a box that spans a neighbour for a frame can
+        catch the neighbour's tag once."""
+        if self.tag_id is None or not self.tag_votes:
+            return self.tag_id
+        return self.tag_id if self.tag_votes.get(self.tag_id, 0) >= 2 else None
+
+    @property
+    def firm_size_type(self) -> str | None:
+        """The size-type code, when read in at least two frames (as ``strong_code``): one
+        reading can come from a box that spans a neighbour."""
+        return self.size_type if self.size_type_votes.get(self.size_type, 0) >= 2 else None
 
 
 # ------------------------------------------------------------------- point cleaning
@@ -290,15 +321,32 @@ class Cuboid:
         return (np.abs(u) <= self.size[0] / 2 + margin) & (np.abs(v) <= self.size[1] / 2 + margin)
 
 
+def interpenetration(fp: np.ndarray, others: list) -> float:
+    """How far a footprint stands inside others: the sum over ``others`` of the overlap's
+    share of the smaller footprint, less ``OVERLAP_TOLERANCE``, where positive."""
+    def area(p):
+        return 0.5 * abs(np.dot(p[:, 0], np.roll(p[:, 1], -1)) - np.dot(p[:, 1], np.roll(p[:, 0], -1)))
+    a = area(fp)
+    out = 0.0
+    for o in others:
+        if np.linalg.norm(fp.mean(axis=0) - o.mean(axis=0)) > 13.0:
+            continue  # farther apart than two 40 ft containers' half lengths
+        share = convex_overlap_area(fp, o) / max(min(a, area(o)), 1e-9)
+        out += max(0.0, share - OVERLAP_TOLERANCE)
+    return out
+
+
 def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0,
-               size_class: str | None = None) -> Cuboid | None:
+               size_class: str | None = None, avoid: list | None = None) -> Cuboid | None:
     """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
 
     Candidates (size class x the two axis assignments x face positions) are ranked by the
     points' distance to the surface alone; the best few of each size class are then scored
     with the 2D-box term too, and the winner is refined on a coarse-to-fine grid.
     ``size_class`` (from the size-type code painted on the container) fixes the class: a
-    door end seen head-on shows nothing of the container's length."""
+    door end seen head-on shows nothing of the container's length.  ``avoid``: footprints of
+    other containers; standing inside one costs ``AVOID_WEIGHT`` per share of overlap
+    (``interpenetration``).  ``Cuboid.cost`` is the fit's cost without that term."""
     if len(xyz) < 6:
         return None
     yaw0 = estimate_yaw(xyz[:, :2])
@@ -314,8 +362,17 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
             d = np.where(_seen_through(xyz, eye, centre, yaw, size), 0.5, d)
         return float(np.mean(d)) / 0.1
 
+    mid = xyz[:, :2].mean(axis=0)
+    avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < 20.0]
+
+    def penalty(centre, yaw, size):
+        if not avoid:
+            return 0.0
+        return AVOID_WEIGHT * interpenetration(footprint(centre, size[0], size[1], yaw), avoid)
+
     def total(centre, yaw, size):
-        return point_cost(centre, yaw, size) + box_weight * _box_cost(obs, centre, yaw, size, ground_z)
+        return (point_cost(centre, yaw, size) + box_weight * _box_cost(obs, centre, yaw, size, ground_z)
+                + penalty(centre, yaw, size))
 
     shortlist = []
     classes = {size_class: SIZE_CLASSES[size_class]} if size_class in SIZE_CLASSES else SIZE_CLASSES
@@ -329,7 +386,7 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
             for cu in _axis_candidates(u, L):
                 for cv in _axis_candidates(v, W):
                     centre = np.array([c * cu - s * cv, s * cu + c * cv])
-                    ranked.append((point_cost(centre, yaw, size), centre, yaw))
+                    ranked.append((point_cost(centre, yaw, size) + penalty(centre, yaw, size), centre, yaw))
         ranked.sort(key=lambda t: t[0])
         picked = ranked[:4]
         # one visible face fits the points as well as a long side as it does as an end (a
@@ -367,8 +424,9 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     unc = float(np.max(np.linalg.norm(near - ctr_best, axis=1))) + 0.03
     L, W, H = size
     d = _surface_distance(xyz, ctr_best, yaw, L, W, H, ground_z)
+    k_fit = k_best - penalty(ctr_best, yaw, size)
     yaw = float((yaw + np.pi) % (2 * np.pi) - np.pi)
-    return Cuboid(np.array([ctr_best[0], ctr_best[1], ground_z + H / 2]), yaw, size_class, size, ground_z, k_best,
+    return Cuboid(np.array([ctr_best[0], ctr_best[1], ground_z + H / 2]), yaw, size_class, size, ground_z, k_fit,
                   float(np.median(d)), unc, len(xyz))
 
 
@@ -493,8 +551,45 @@ def _identity_conflict(ta, tb) -> bool:
     return any(x is not None and y is not None and x != y for x, y in zip(ta, tb))
 
 
+def seen_apart(tracks: list[TrackCloud], min_frames: int = 2, max_share: float = 0.1) -> set[tuple[int, int]]:
+    """Pairs of tracks (i < j) that show two objects: the same camera saw both at once, in
+    at least ``min_frames`` frames, side by side (in the median frame less than
+    ``max_share`` of the smaller box overlaps the other).  The detector and tracker kept
+    them apart, so no chain of overlapping 3D fits may join them: in a row standing end to
+    end, a box that spans two neighbours overlaps the fits of both.  A box inside another
+    (a part and the whole) is not apart.  Measured with the shipped detector: neighbours
+    standing end to end 0.3 m apart (``yard_rows`` row B) overlap by 0 to 2 % of the smaller
+    box; two tracks on parts of one container (``thesis_sunny``) by 12 to 35 %."""
+    by_cam: dict[str, list[int]] = {}
+    for i, t in enumerate(tracks):
+        by_cam.setdefault(t.name.split(":")[0], []).append(i)
+    boxes = [{f: o.box for f, o in zip(t.frames, t.observations)} for t in tracks]
+    out = set()
+    for idx in by_cam.values():
+        for a, i in enumerate(idx):
+            for j in idx[a + 1:]:
+                common = boxes[i].keys() & boxes[j].keys()
+                if len(common) < min_frames:
+                    continue
+                shares = [_overlap_of_smaller(boxes[i][f], boxes[j][f]) for f in common]
+                if float(np.median(shares)) < max_share:
+                    out.add((min(i, j), max(i, j)))
+    return out
+
+
+def _overlap_of_smaller(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return ix * iy / max(small, 1e-9)
+
+
+def _groups_apart(apart: set, ga, gb) -> bool:
+    return any((min(i, j), max(i, j)) in apart for i in ga for j in gb)
+
+
 def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: list[np.ndarray] | None = None,
-                 overlap: float = 0.30, support: float = 0.5) -> list[list[int]]:
+                 overlap: float = 0.30, support: float = 0.5, apart: set | None = None) -> list[list[int]]:
     """Which tracks show the same container (union-find).
 
     Two fitted tracks are one container when their footprints overlap (IoU > ``overlap``):
@@ -502,10 +597,12 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     enough, because a keypoint inside two overlapping track boxes belongs to both tracks
     whichever container it lies on.  A track too small to fit joins the container whose
     footprint holds at least ``support`` of its points.  Tracks with different identities
-    (tag ID, ISO code) are never joined."""
+    (tag ID, ISO code) are never joined, nor two groups holding tracks ``seen_apart``."""
     n = len(tracks)
     parent = list(range(n))
-    ident = [[t.tag_id, t.strong_code] for t in tracks]
+    ident = [[t.firm_tag, t.strong_code] for t in tracks]
+    members = {i: [i] for i in range(n)}
+    apart = apart or set()
 
     def find(a):
         while parent[a] != a:
@@ -515,10 +612,11 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
 
     def union(a, b):
         ra, rb = find(a), find(b)
-        if ra == rb or _identity_conflict(ident[ra], ident[rb]):
+        if ra == rb or _identity_conflict(ident[ra], ident[rb]) or _groups_apart(apart, members[ra], members[rb]):
             return
         parent[rb] = ra
         ident[ra] = [x if x is not None else y for x, y in zip(ident[ra], ident[rb])]
+        members[ra] += members.pop(rb)
 
     fitted = [i for i in range(n) if fits[i] is not None]
     pairs = []
@@ -605,9 +703,12 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
                 continue
             if tr.get(key) is not None:
                 setattr(t, attr, tr[key])
+            if attr == "tag_id":
+                t.tag_votes = {int(k): int(v) for k, v in (tr.get("votes") or {}).items()}
             if attr == "iso_code":
                 t.code_votes = dict(tr.get("votes") or ({tr[key]: 1} if tr.get(key) else {}))
                 t.size_type = tr.get("size_type")
+                t.size_type_votes = dict(tr.get("size_type_votes") or {})
 
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
@@ -630,54 +731,67 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
         fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
-    groups = group_tracks(tracks, fits, cleaned)
+    apart = seen_apart(tracks)
+    groups = group_tracks(tracks, fits, cleaned, apart=apart)
 
-    def fit_group(g):
+    def fit_group(g, avoid=None):
         # the tracks' objects together; not split again, since a container's face seen
         # from afar is sparse and DBSCAN would cut it into pieces
         xyz = np.concatenate([mains[i] for i in g])
         if len(xyz) < cfg.cuboid_min_points:
             return None, None  # a few stray points that no container explains
         fit = fit_cuboid(xyz, [o for i in g for o in tracks[i].observations], ground_z,
-                         size_class=_size_hint([tracks[i] for i in g]))
+                         size_class=_size_hint([tracks[i] for i in g]), avoid=avoid)
         if fit is None or fit.residual_m > cfg.cuboid_max_residual:
             return None, None
         return fit, xyz
     fitted = [(g, *fit_group(g)) for g in groups]
     fitted = [f for f in fitted if f[1] is not None]
-    fitted = _absorb_supported(fitted, tracks, fit_group)
+    fitted = _absorb_supported(fitted, tracks, fit_group, apart)
+
+    fitted = [f for f in fitted if np.percentile(f[2][:, 2] - ground_z, 98) >= MIN_HEIGHT_SHARE * f[1].size[2]]
+    # An unplaced model (its cost flat over more than half a container's width) is kept
+    # only for an identity that no placed model carries: otherwise nothing fixes where it
+    # stands and nothing new says which container it is.
+    placed = [f[1].reported_uncertainty_m <= f[1].size[1] / 2 for f in fitted]
+    known = {x for f, p in zip(fitted, placed) if p for x in zip((0, 1), _group_identity(tracks, f[0])) if x[1] is not None}
+    fitted = [f for f, p in zip(fitted, placed)
+              if p or {x for x in zip((0, 1), _group_identity(tracks, f[0])) if x[1] is not None} - known]
+    fitted = _separate(fitted, fit_group)
     models = []
     for g, fit, _ in fitted:
-        unplaced = fit.reported_uncertainty_m > fit.size[1] / 2
-        if unplaced and _group_identity(tracks, g) == [None, None]:
-            continue  # nothing fixes where it stands, and nothing says which container it is
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
     return models
 
 
 def _size_hint(tracks) -> str | None:
-    """The size class the tracks' size-type codes agree on (None when none was read or
-    they disagree)."""
+    """The size class that more than half of the tracks' size-type codes give (None when
+    none was read or no class holds a majority).  One track whose box spans a neighbour
+    can read the neighbour's code; it must not unfix the class the others agree on."""
+    from collections import Counter
     from .codes import size_class_of  # lazily: vat.codes loads OpenCV
-    classes = {size_class_of(t.size_type) for t in tracks if t.size_type} - {None}
-    return classes.pop() if len(classes) == 1 else None
+    votes = Counter(c for c in (size_class_of(t.firm_size_type) for t in tracks if t.firm_size_type) if c is not None)
+    if not votes:
+        return None
+    cls, n = votes.most_common(1)[0]
+    return cls if 2 * n > sum(votes.values()) else None
 
 
 def _group_identity(tracks, g) -> list:
     """[tag ID, firm ISO code] of a group of tracks (the first found of each, or None)."""
-    tag = next((tracks[i].tag_id for i in g if tracks[i].tag_id is not None), None)
+    tag = next((tracks[i].firm_tag for i in g if tracks[i].firm_tag is not None), None)
     code = next((tracks[i].strong_code for i in g if tracks[i].strong_code is not None), None)
     return [tag, code]
 
 
-def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5, interpenetrate=0.3):
+def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10, support=0.5, interpenetrate=0.3):
     """A smaller model most of whose points lie on a bigger model (inside its footprint
     grown by ``margin``, less than a tight row's gap) is part of that container: a small
     track's partial view fitted on its own lands beside the container it shows.  So is one
     whose footprint overlaps the bigger one's by more than ``interpenetrate`` of its own
     area: two containers on the ground cannot stand in one place (tight rows do not
-    overlap at all)."""
+    overlap at all).  Not across different identities, nor between tracks ``seen_apart``."""
     changed = True
     while changed:
         changed = False
@@ -689,7 +803,8 @@ def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5, inter
                 if (fit_big.contains_xy(pts[:, :2], margin).mean() < support
                         and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate):
                     continue
-                if _identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big)):
+                if (_identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big))
+                        or _groups_apart(apart, g_small, g_big)):
                     continue
                 g = g_big + g_small
                 fit, p = fit_group(g)
@@ -704,8 +819,43 @@ def _absorb_supported(fitted, tracks, fit_group, margin=0.10, support=0.5, inter
     return fitted
 
 
+def _separate(fitted, fit_group):
+    """Models left standing inside one another (their tracks may not be merged: different
+    identities, or seen apart) are refitted with the others' footprints to avoid.  Each
+    round refits every such model and moves the one whose fit cost rises least (among the
+    refits that lower fit cost plus overlap penalty): of two overlapping models, the one
+    whose evidence pins it less gives way.  This is what turns a door end fitted as a long
+    side, lying across its neighbours in a tight row, back to stand between them."""
+    for _ in range(2 * len(fitted)):
+        best = None
+        for k, (g, fit, _) in enumerate(fitted):
+            others = [f[1].footprint() for m, f in enumerate(fitted) if m != k]
+            now = interpenetration(fit.footprint(), others)
+            if now <= 0:
+                continue
+            new, pts = fit_group(g, avoid=others)
+            if new is None:
+                continue
+            after = interpenetration(new.footprint(), others)
+            if new.cost + AVOID_WEIGHT * after >= fit.cost + AVOID_WEIGHT * now - 1e-6:
+                continue
+            rise = new.cost - fit.cost
+            if rise > MAX_REFIT_RISE:
+                continue
+            if best is None or rise < best[0]:
+                best = (rise, k, (g, new, pts))
+        if best is None:
+            break
+        fitted[best[1]] = best[2]
+    return fitted
+
+
 def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:
-    tag = next((t.tag_id for t in tracks if t.tag_id is not None), None)
+    tags: dict[int, int] = {}
+    for t in tracks:
+        for k, n in (t.tag_votes or ({t.tag_id: 1} if t.tag_id is not None else {})).items():
+            tags[k] = tags.get(k, 0) + n
+    tag = max(tags, key=lambda k: (tags[k], -k)) if tags else None
     votes: dict[str, int] = {}
     for t in tracks:
         for c, n in (t.code_votes or ({t.iso_code: 1} if t.iso_code else {})).items():
