@@ -308,3 +308,43 @@ def test_import_cvat_exports(tmp_path):
     assert c2[:, 1].tolist() == [2] and np.all(c1[:, 6] == 1)
     with pytest.raises(VatError, match="unknown track format"):
         import_tracks(ws, src, fmt="kitti")
+
+
+# ------------------------------------------------------------------ matching and revival
+
+
+def test_confirmed_tracks_are_matched_before_tentative_ones():
+    """A container the detector cut in two for a frame left a newborn track on one piece;
+    the next frame's whole box overlaps that piece more than the confirmed track's
+    (shrunken) box, and still goes to the confirmed track."""
+    confirmed = KalmanBoxTrack(np.array([800.0, 300, 1200, 560]), 1)
+    confirmed.hits = 5
+    newborn = KalmanBoxTrack(np.array([800.0, 400, 1200, 700]), 2)
+    whole = np.array([[800.0, 300, 1200, 700]])
+    predicted = np.array([t.box for t in (confirmed, newborn)])
+    assert iou_matrix(whole, predicted)[0].tolist() == pytest.approx([0.65, 0.75])
+    tracker = EgoSortTracker(CAM)
+    tracker.tracks = [confirmed, newborn]
+    matches, unmatched = tracker.match(whole, predicted)
+    assert matches.tolist() == [[0, 0]] and unmatched.size == 0
+    tracker.confirmed_first = False  # SORT: one assignment for all, the newborn wins
+    matches, _ = tracker.match(whole, predicted)
+    assert matches.tolist() == [[0, 1]]
+
+
+@pytest.mark.parametrize("lost_frames, same", [(None, True), (20, False)])
+def test_a_container_seen_again_after_long_comes_back_as_itself(lost_frames, same):
+    """Containers do not move: by default a lost track's outline waits for the rest of the
+    survey (here 30 frames unseen, longer than a 20-frame limit would keep it)."""
+    assert EgoSortTracker(CAM).lost_frames is None
+    container = box_edge_points([9.0, 0.0, 0.0], (6.06, 2.44, 2.59), 0.0)
+    T = body_pose(0.0, 0.0, 0.0) @ T_BODY_CAM
+    box = np.append(silhouette(container, T), 0.9)[None]
+    tracker = EgoSortTracker(CAM, iou_min=0.3, min_hits=3, max_age=3, lost_frames=lost_frames)
+    ids = []
+    for frame in range(40):
+        out = tracker.update(box if frame < 6 or frame >= 36 else np.empty((0, 5)), T, 1.0)
+        ids.append({int(i) for i in out[:, 4]})
+    first, last = ids[5], ids[39]
+    assert len(first) == 1 and len(last) == 1
+    assert (first == last) == same

@@ -297,6 +297,12 @@ class SortTracker:
         unmatched_t = np.setdiff1d(np.arange(nt), pairs[:, 1])
         return pairs.astype(int), unmatched_d, unmatched_t
 
+    def match(self, det_boxes: np.ndarray, predicted: np.ndarray):
+        """This frame's (matches [detection, track], unmatched detections): SORT matches
+        all tracks at once (``associate``)."""
+        matches, unmatched_d, _ = self.associate(det_boxes, predicted)
+        return matches, unmatched_d
+
     def birth(self, dets: np.ndarray) -> None:
         """Starts a track for each unmatched detection (D, 5) ``x1, y1, x2, y2, score``."""
         for d in dets:
@@ -325,7 +331,7 @@ class SortTracker:
         dets = dets[(dets[:, 2] > dets[:, 0]) & (dets[:, 3] > dets[:, 1])]
 
         predicted = self.predict(box_transform, dt)
-        matches, unmatched_dets, _ = self.associate(dets[:, :4], predicted)
+        matches, unmatched_dets = self.match(dets[:, :4], predicted)
         for d, t in matches:
             self.tracks[t].update(dets[d, :4], dets[d, 4])
         self.birth(dets[unmatched_dets])
@@ -601,8 +607,10 @@ def box_plane(camera, box, T_world_cam, height: float = CONTAINER_HEIGHT_M,
     return np.append(n, n @ c_w + dist), measured
 
 
-LOST_FRAMES = 20
-"""Frames a lost ego track (deleted, or carried out of view) can still be revived."""
+LOST_FRAMES = None
+"""Frames a lost ego track (deleted, or carried out of view) can still be revived; None:
+for the rest of the survey.  Containers do not move, so a track's outline in the world
+stays where it was however long ago it was seen."""
 OUTLINE_HISTORY = 4
 """Matched boxes whose outlines (in the world) a track keeps for reviving it."""
 
@@ -627,9 +635,12 @@ class EgoSortTracker(SortTracker):
       (``warp_boxes``); None: off.
     * ``report_confirmed = True``: a track with ``min_hits`` matches is reported whenever
       matched, not only on a new streak of ``min_hits`` after each miss (SORT's rule).
-    * ``lost_frames = 20``: a confirmed track that is deleted (``max_age`` misses) or
+    * ``confirmed_first = True``: confirmed tracks are matched before tentative ones
+      (``match``), as DeepSORT's matching cascade does.
+    * ``lost_frames = None``: a confirmed track that is deleted (``max_age`` misses) or
       carried out of the image keeps the outlines of its last ``OUTLINE_HISTORY`` matched
-      boxes, in the world frame; for this many frames, detections that no live track
+      boxes, in the world frame; for this many frames (None: the rest of the survey;
+      0: off), detections that no live track
       takes are first matched (IoU >= iou_min, Hungarian) to those outlines projected
       into the current image, and a match revives the track with its ID instead of
       starting a new one: a container that leaves the view in a turn, or hides behind a
@@ -641,7 +652,7 @@ class EgoSortTracker(SortTracker):
     def __init__(self, camera, iou_min: float = 0.3, min_hits: int = 3, max_age: int = 3,
                  ids: IdAllocator | None = None, use_depth: bool = True,
                  container_height: float = CONTAINER_HEIGHT_M,
-                 cam_height: float = CAMERA_HEIGHT_PRIOR_M, lost_frames: int = LOST_FRAMES):
+                 cam_height: float = CAMERA_HEIGHT_PRIOR_M, lost_frames: int | None = LOST_FRAMES):
         super().__init__(iou_min=iou_min, min_hits=min_hits, max_age=max_age, ids=ids)
         self.camera = camera
         self.use_depth = bool(use_depth)
@@ -649,7 +660,8 @@ class EgoSortTracker(SortTracker):
         self.residual_velocity = False
         self.border: float | None = 3.0
         self.report_confirmed = True
-        self.lost_frames = int(lost_frames)
+        self.confirmed_first = True
+        self.lost_frames = None if lost_frames is None else int(lost_frames)
         self.lost: list[list] = []
         """Tracks that can be revived: ``[track, frames since lost]``."""
         self._outlines: dict[int, list[np.ndarray]] = {}  # id -> (P, 4) homogeneous world points
@@ -697,6 +709,23 @@ class EgoSortTracker(SortTracker):
                 track.kf.x[4:, 0] = 0.0
         return super().predict(box_transform, dt)
 
+    def match(self, det_boxes: np.ndarray, predicted: np.ndarray):
+        """Confirmed tracks (``min_hits`` matches) are matched first, tentative ones to the
+        detections left over (with ``confirmed_first``; else as SORT).  A container the
+        detector cuts in two for a frame starts a tentative track on the second piece;
+        matched together, that newborn can take the next frame's whole box from the
+        track it belongs to, which then dies."""
+        if not self.confirmed_first:
+            return super().match(det_boxes, predicted)
+        confirmed = np.array([t.hits >= self.min_hits for t in self.tracks], dtype=bool)
+        first = np.nonzero(confirmed)[0]
+        second = np.nonzero(~confirmed)[0]
+        m1, rest, _ = self.associate(det_boxes, predicted[first])
+        m2, rest2, _ = self.associate(det_boxes[rest], predicted[second])
+        matches = np.concatenate([np.c_[m1[:, 0], first[m1[:, 1]]],
+                                  np.c_[rest[m2[:, 0]], second[m2[:, 1]]]]).astype(int).reshape(-1, 2)
+        return matches, rest[rest2]
+
     def birth(self, dets: np.ndarray) -> None:
         """Revives lost tracks whose projected outlines the detections match, then starts
         tracks for the rest (``SortTracker.birth``)."""
@@ -731,12 +760,12 @@ class EgoSortTracker(SortTracker):
             transform = self.motion_transform(invert_T(self._T_now) @ self._T_prev)
         before = {t.id: t for t in self.tracks}
         # the lost pool ages before this frame's revivals
-        self.lost = [[t, k + 1] for t, k in self.lost if k + 1 <= self.lost_frames]
+        self.lost = [[t, k + 1] for t, k in self.lost if self.lost_frames is None or k + 1 <= self.lost_frames]
         out = super().update(detections, box_transform=transform, dt=dt)
         alive = {t.id for t in self.tracks}
         for tid, track in before.items():
             if tid not in alive:
-                if self.lost_frames > 0 and track.hits >= self.min_hits and tid in self._outlines:
+                if self.lost_frames != 0 and track.hits >= self.min_hits and tid in self._outlines:
                     self.lost.append([track, 0])
                 else:
                     self._outlines.pop(tid, None)
@@ -750,7 +779,7 @@ class EgoSortTracker(SortTracker):
                     track.plane_world = plane
                 if measured is not None and 0.0 < measured < self.container_height:
                     self._cam_heights.append(measured)
-            if self.lost_frames > 0 and seen:
+            if self.lost_frames != 0 and seen:
                 boxes = np.array([t.last_box for t in seen])
                 h = lift_boxes(self.camera, boxes, self._planes(seen, T)) @ T.T
                 for track, pts in zip(seen, h):
