@@ -343,3 +343,23 @@ def test_a_model_lower_than_any_container_is_dropped(monkeypatch):
     for top, kept in ((1.2, 0), (2.5, 1)):
         t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.3], [8, 3.85, top], (400, 3)), np.arange(400), [], tag_id=7)
         assert len(build_models([t], 0.0, ModelConfig(), log=lambda *a: None)) == kept
+
+
+def test_box_views_cost_is_the_mean_one_minus_iou_over_the_views():
+    """The vectorised 2D term equals the per-view projection (``_projected_box``)."""
+    from vat.model import _BoxViews
+    rng = np.random.default_rng(9)
+    t = track(rng, "c1:1", (9.0, -6.0), 0.2, "40ft", "c3")
+    t2 = track(rng, "c2:2", (9.0, -6.0), 0.2, "40ft", "c2", xs=np.arange(-8, 2, 0.6))
+    obs = t.observations + t2.observations
+    for ob in obs:
+        ob.box = ob.box + rng.normal(0, 15, 4)
+    corners = box_corners([9.3, -6.2, 0.0], SIZE_CLASSES["40ft"], 0.25)
+
+    def iou(a, b):
+        ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+        iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+        return ix * iy / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - ix * iy)
+    expect = np.mean([1.0 if (pb := _projected_box(ob, corners)) is None else 1.0 - iou(pb, ob.box) for ob in obs])
+    assert _BoxViews(obs).cost(corners) == pytest.approx(expect, abs=1e-9)
+    assert _BoxViews([]).cost(corners) == 0.0

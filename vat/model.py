@@ -266,28 +266,41 @@ def _projected_box(ob: Observation, corners):
     return np.array([x1, y1, x2, y2])
 
 
-def _iou(a, b):
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / max((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter, 1e-9)
+class _BoxViews:
+    """The track boxes a model must explain, stacked per camera so that a candidate box is
+    projected into all of them at once (``_projected_box`` per view, vectorised)."""
 
+    def __init__(self, observations: list):
+        by_cam: dict[int, list] = {}
+        for ob in observations:
+            by_cam.setdefault(id(ob.camera), []).append(ob)
+        self.n = len(observations)
+        self.groups = [(obs[0].camera, np.array([o.cam_from_world[:3, :3] for o in obs]),
+                        np.array([o.cam_from_world[:3, 3] for o in obs]), np.array([o.box for o in obs], float))
+                       for obs in by_cam.values()]
 
-def _box_cost(ob_list, centre_xy, yaw, size, ground_z):
-    """Mean 1 - IoU between the projected model and the track boxes it should explain.
-    A track box smaller than the projection (occlusion) costs less than one larger than it."""
-    if not ob_list:
-        return 0.0
-    L, W, H = size
-    corners = box_corners([centre_xy[0], centre_xy[1], ground_z], (L, W, H), yaw)
-    costs = []
-    for ob in ob_list:
-        pb = _projected_box(ob, corners)
-        if pb is None:
-            costs.append(1.0)
-            continue
-        costs.append(1.0 - _iou(pb, ob.box))
-    return float(np.mean(costs))
+    def cost(self, corners: np.ndarray) -> float:
+        """Mean over the views of 1 - IoU between the box's image (the bounding box of its
+        projected edges, clipped to the image) and the track box; 1 where it is unseen."""
+        if not self.n:
+            return 0.0
+        pts = _EDGE_WEIGHTS @ corners
+        total = 0.0
+        for cam, R, t, boxes in self.groups:
+            k = len(boxes)
+            P = np.einsum("kij,nj->kni", R, pts) + t[:, None, :]
+            uv, valid = cam.project(P.reshape(-1, 3))
+            uv, valid = uv.reshape(k, -1, 2), valid.reshape(k, -1).all(axis=1)
+            uv = np.where(np.isfinite(uv), uv, 0.0)
+            size = np.array([cam.width, cam.height], float)
+            lo, hi = np.clip(uv.min(axis=1), 0, size), np.clip(uv.max(axis=1), 0, size)
+            ok = valid & ((hi - lo) >= 1).all(axis=1)
+            ix = np.maximum(0.0, np.minimum(hi[:, 0], boxes[:, 2]) - np.maximum(lo[:, 0], boxes[:, 0]))
+            iy = np.maximum(0.0, np.minimum(hi[:, 1], boxes[:, 3]) - np.maximum(lo[:, 1], boxes[:, 1]))
+            inter = ix * iy
+            union = np.prod(hi - lo, axis=1) + np.prod(boxes[:, 2:] - boxes[:, :2], axis=1) - inter
+            total += float(np.where(ok, 1.0 - inter / np.maximum(union, 1e-9), 1.0).sum())
+        return total / self.n
 
 
 @dataclass
@@ -350,11 +363,14 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     if len(xyz) < 6:
         return None
     yaw0 = estimate_yaw(xyz[:, :2])
-    # A box per frame is plenty, and each costs a projection.
-    obs = observations[:: max(1, len(observations) // 12)]
+    # every track box has a say: a dozen of them, as this took once for speed, left a
+    # container whose points lie on part of one face (R1 behind the car) up to 0.7 m off,
+    # depending on which dozen
+    obs = observations
+    views = _BoxViews(obs)
 
     # where the track was seen from: a point can only lie on a wall that faces a camera
-    eye = np.array([o.centre[:2] for o in obs]) if obs else None
+    eye = np.array([o.centre[:2] for o in obs[:: max(1, len(obs) // 24)]]) if obs else None
 
     def point_cost(centre, yaw, size):
         d = np.minimum(_surface_distance(xyz, centre, yaw, *size, ground_z), 0.5)
@@ -371,8 +387,8 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
         return AVOID_WEIGHT * interpenetration(footprint(centre, size[0], size[1], yaw), avoid)
 
     def total(centre, yaw, size):
-        return (point_cost(centre, yaw, size) + box_weight * _box_cost(obs, centre, yaw, size, ground_z)
-                + penalty(centre, yaw, size))
+        corners = box_corners([centre[0], centre[1], ground_z], size, yaw)
+        return point_cost(centre, yaw, size) + box_weight * views.cost(corners) + penalty(centre, yaw, size)
 
     shortlist = []
     classes = {size_class: SIZE_CLASSES[size_class]} if size_class in SIZE_CLASSES else SIZE_CLASSES
