@@ -841,28 +841,40 @@ def _separate(fitted, fit_group):
     round refits every such model and moves the one whose fit cost rises least (among the
     refits that lower fit cost plus overlap penalty): of two overlapping models, the one
     whose evidence pins it less gives way.  This is what turns a door end fitted as a long
-    side, lying across its neighbours in a tight row, back to stand between them."""
+    side, lying across its neighbours in a tight row, back to stand between them.  A
+    model's refit is kept from round to round unless a model near it moved (the overlap
+    test looks 13 m, the refit 20 m from a model)."""
+    cache: dict[int, tuple | None] = {}  # model index -> (rise, refit) or None (no move)
+
+    def candidate(k):
+        g, fit, _ = fitted[k]
+        others = [f[1].footprint() for m, f in enumerate(fitted) if m != k]
+        now = interpenetration(fit.footprint(), others)
+        if now <= 0:
+            return None
+        new, pts = fit_group(g, avoid=others)
+        if new is None:
+            return None
+        after = interpenetration(new.footprint(), others)
+        rise = new.cost - fit.cost
+        if new.cost + AVOID_WEIGHT * after >= fit.cost + AVOID_WEIGHT * now - 1e-6 or rise > MAX_REFIT_RISE:
+            return None
+        return rise, (g, new, pts)
+
     for _ in range(2 * len(fitted)):
-        best = None
-        for k, (g, fit, _) in enumerate(fitted):
-            others = [f[1].footprint() for m, f in enumerate(fitted) if m != k]
-            now = interpenetration(fit.footprint(), others)
-            if now <= 0:
-                continue
-            new, pts = fit_group(g, avoid=others)
-            if new is None:
-                continue
-            after = interpenetration(new.footprint(), others)
-            if new.cost + AVOID_WEIGHT * after >= fit.cost + AVOID_WEIGHT * now - 1e-6:
-                continue
-            rise = new.cost - fit.cost
-            if rise > MAX_REFIT_RISE:
-                continue
-            if best is None or rise < best[0]:
-                best = (rise, k, (g, new, pts))
-        if best is None:
+        for k in range(len(fitted)):
+            if k not in cache:
+                cache[k] = candidate(k)
+        moves = [(c[0], k) for k, c in cache.items() if c is not None]
+        if not moves:
             break
-        fitted[best[1]] = best[2]
+        _, k = min(moves)
+        old = fitted[k][1].centre[:2]
+        fitted[k] = cache[k][1]
+        moved = (old, fitted[k][1].centre[:2])
+        for m in list(cache):
+            if m == k or min(np.linalg.norm(fitted[m][1].centre[:2] - c) for c in moved) < 40.0:
+                del cache[m]
     return fitted
 
 
