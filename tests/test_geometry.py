@@ -128,3 +128,9 @@ def test_footprint_overlap_area():
     assert convex_overlap_area(a, footprint([0, 0], 6.0, 2.0, np.pi / 2)) == pytest.approx(4.0)  # a cross
     assert convex_overlap_area(a, footprint([6.3, 0], 6.0, 2.0, 0.0)) == 0.0
     assert convex_overlap_area(a, footprint([0, 0], 1.0, 1.0, np.pi / 4)) == pytest.approx(1.0)  # inside
+
+
+def test_polygon_area():
+    from vat.geometry import footprint, polygon_area
+    assert polygon_area(footprint([3, -2], 6.058, 2.438, 0.7)) == pytest.approx(6.058 * 2.438)
+    assert polygon_area([[0, 0], [2, 0], [0, 2]]) == pytest.approx(2.0)

@@ -294,9 +294,12 @@ def convex_overlap_area(a, b) -> float:
                 out.append(cur)
             if (sc >= 0) != (sn >= 0):
                 out.append(cur + (nxt - cur) * (sc / (sc - sn)))
-    if len(out) < 3:
-        return 0.0
-    P = np.array(out)
+    return polygon_area(np.array(out)) if len(out) >= 3 else 0.0
+
+
+def polygon_area(P) -> float:
+    """Area of a simple polygon ((N, 2) vertices in order), shoelace formula."""
+    P = np.asarray(P, float)
     return float(0.5 * abs(np.dot(P[:, 0], np.roll(P[:, 1], -1)) - np.dot(P[:, 1], np.roll(P[:, 0], -1))))
 
 

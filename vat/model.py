@@ -35,7 +35,8 @@ import numpy as np
 
 from .config import ModelConfig
 from .errors import VatError
-from .geometry import FisheyeCamera, box_corners, convex_overlap_area, footprint, invert_T, transform_points
+from .geometry import (FisheyeCamera, box_corners, convex_overlap_area, footprint, invert_T, polygon_area,
+                       transform_points)
 from .io import write_json
 
 SIZE_CLASSES = {  # (length, width, height) m, ISO 668
@@ -337,14 +338,12 @@ class Cuboid:
 def interpenetration(fp: np.ndarray, others: list) -> float:
     """How far a footprint stands inside others: the sum over ``others`` of the overlap's
     share of the smaller footprint, less ``OVERLAP_TOLERANCE``, where positive."""
-    def area(p):
-        return 0.5 * abs(np.dot(p[:, 0], np.roll(p[:, 1], -1)) - np.dot(p[:, 1], np.roll(p[:, 0], -1)))
-    a = area(fp)
+    a = polygon_area(fp)
     out = 0.0
     for o in others:
         if np.linalg.norm(fp.mean(axis=0) - o.mean(axis=0)) > 13.0:
             continue  # farther apart than two 40 ft containers' half lengths
-        share = convex_overlap_area(fp, o) / max(min(a, area(o)), 1e-9)
+        share = convex_overlap_area(fp, o) / max(min(a, polygon_area(o)), 1e-9)
         out += max(0.0, share - OVERLAP_TOLERANCE)
     return out
 
@@ -553,14 +552,12 @@ def merge_spheres(clouds: list[np.ndarray], cfg: ModelConfig) -> list[tuple[Sphe
 
 
 def _footprint_iou(a: Cuboid, b: Cuboid, of_smaller: bool = False) -> float:
-    """IoU of two footprints by sampling (exact enough for a merge decision); with
-    ``of_smaller`` the intersection over the smaller footprint instead."""
-    lo = np.minimum(a.footprint().min(axis=0), b.footprint().min(axis=0))
-    hi = np.maximum(a.footprint().max(axis=0), b.footprint().max(axis=0))
-    g = np.stack(np.meshgrid(np.arange(lo[0], hi[0], 0.1), np.arange(lo[1], hi[1], 0.1)), -1).reshape(-1, 2)
-    ia, ib = a.contains_xy(g), b.contains_xy(g)
-    den = min(ia.sum(), ib.sum()) if of_smaller else (ia | ib).sum()
-    return float((ia & ib).sum() / den) if den else 0.0
+    """IoU of two footprints; with ``of_smaller`` the intersection over the smaller
+    footprint instead."""
+    inter = convex_overlap_area(a.footprint(), b.footprint())
+    area_a, area_b = a.size[0] * a.size[1], b.size[0] * b.size[1]
+    den = min(area_a, area_b) if of_smaller else area_a + area_b - inter
+    return inter / den if den > 0 else 0.0
 
 
 def _identity_conflict(ta, tb) -> bool:
