@@ -761,21 +761,27 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     fitted = [(g, *fit_group(g)) for g in groups]
     fitted = [f for f in fitted if f[1] is not None]
     fitted = _absorb_supported(fitted, tracks, fit_group, apart)
-
-    fitted = [f for f in fitted if np.percentile(f[2][:, 2] - ground_z, 98) >= MIN_HEIGHT_SHARE * f[1].size[2]]
-    # An unplaced model (its cost flat over more than half a container's width) is kept
-    # only for an identity that no placed model carries: otherwise nothing fixes where it
-    # stands and nothing new says which container it is.
-    placed = [f[1].reported_uncertainty_m <= f[1].size[1] / 2 for f in fitted]
-    known = {x for f, p in zip(fitted, placed) if p for x in zip((0, 1), _group_identity(tracks, f[0])) if x[1] is not None}
-    fitted = [f for f, p in zip(fitted, placed)
-              if p or {x for x in zip((0, 1), _group_identity(tracks, f[0])) if x[1] is not None} - known]
-    fitted = _separate(fitted, fit_group)
+    fitted = _separate(_drop_non_containers(fitted, tracks, ground_z), fit_group)
     models = []
     for g, fit, _ in fitted:
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
     return models
+
+
+def _drop_non_containers(fitted, tracks, ground_z):
+    """Models that are no container, or add nothing: one whose points stay below
+    ``MIN_HEIGHT_SHARE`` of its height (lower than any container), and one left unplaced
+    (its cost flat over more than half a container's width) whose identity, if any, a
+    placed model already carries: nothing fixes where it stands, and nothing new says
+    which container it is."""
+    fitted = [f for f in fitted if np.percentile(f[2][:, 2] - ground_z, 98) >= MIN_HEIGHT_SHARE * f[1].size[2]]
+
+    def identity(g):
+        return {(k, v) for k, v in zip(("tag", "code"), _group_identity(tracks, g)) if v is not None}
+    placed = [fit.reported_uncertainty_m <= fit.size[1] / 2 for _, fit, _ in fitted]
+    known = set().union(*(identity(g) for (g, _, _), p in zip(fitted, placed) if p))
+    return [f for f, p in zip(fitted, placed) if p or identity(f[0]) - known]
 
 
 def _size_hint(tracks) -> str | None:
