@@ -845,8 +845,9 @@ def _separate(fitted, fit_group):
     refits that lower fit cost plus overlap penalty): of two overlapping models, the one
     whose evidence pins it less gives way.  This is what turns a door end fitted as a long
     side, lying across its neighbours in a tight row, back to stand between them.  A
-    model's refit is kept from round to round unless a model near it moved (the overlap
-    test looks 13 m, the refit 20 m from a model)."""
+    model's refit is kept from round to round unless a model moved within 26 m of it: the
+    overlap test ignores footprints whose centres are 13 m apart (two 40 ft half lengths),
+    and a refit's candidates stay within about as much of where the model stood."""
     cache: dict[int, tuple | None] = {}  # model index -> (rise, refit) or None (no move)
 
     def candidate(k):
@@ -876,7 +877,7 @@ def _separate(fitted, fit_group):
         fitted[k] = cache[k][1]
         moved = (old, fitted[k][1].centre[:2])
         for m in list(cache):
-            if m == k or min(np.linalg.norm(fitted[m][1].centre[:2] - c) for c in moved) < 40.0:
+            if m == k or min(np.linalg.norm(fitted[m][1].centre[:2] - c) for c in moved) < 26.0:
                 del cache[m]
     return fitted
 
