@@ -59,6 +59,7 @@ MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's
 # edge; points that stay below 60 % of that (1.55 m) belong to something lower than any
 # container: a car (about 1.5 m), a stack of pallets.
 MIN_HEIGHT_SHARE = 0.6
+FIRM_READS = 2  # frames a code, tag or size type must be read in to count (a misread is rarely repeated)
 
 
 @dataclass
@@ -91,7 +92,7 @@ class TrackCloud:
         if not self.code_votes:
             return None
         code, n = max(self.code_votes.items(), key=lambda kv: (kv[1], kv[0]))
-        return code if n >= 2 else None
+        return code if n >= FIRM_READS else None
 
     @property
     def firm_tag(self) -> int | None:
@@ -100,13 +101,13 @@ class TrackCloud:
         catch the neighbour's tag once."""
         if self.tag_id is None or not self.tag_votes:
             return self.tag_id
-        return self.tag_id if self.tag_votes.get(self.tag_id, 0) >= 2 else None
+        return self.tag_id if self.tag_votes.get(self.tag_id, 0) >= FIRM_READS else None
 
     @property
     def firm_size_type(self) -> str | None:
         """The size-type code, when read in at least two frames (as ``strong_code``): one
         reading can come from a box that spans a neighbour."""
-        return self.size_type if self.size_type_votes.get(self.size_type, 0) >= 2 else None
+        return self.size_type if self.size_type_votes.get(self.size_type, 0) >= FIRM_READS else None
 
 
 # ------------------------------------------------------------------- point cleaning
@@ -365,11 +366,11 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     # every track box has a say: a dozen of them, as this took once for speed, left a
     # container whose points lie on part of one face (R1 behind the car) up to 0.7 m off,
     # depending on which dozen
-    obs = observations
-    views = _BoxViews(obs)
+    views = _BoxViews(observations)
 
     # where the track was seen from: a point can only lie on a wall that faces a camera
-    eye = np.array([o.centre[:2] for o in obs[:: max(1, len(obs) // 24)]]) if obs else None
+    eye = (np.array([o.centre[:2] for o in observations[:: max(1, len(observations) // 24)]])
+           if observations else None)
 
     def point_cost(centre, yaw, size):
         d = np.minimum(_surface_distance(xyz, centre, yaw, *size, ground_z), 0.5)
@@ -882,16 +883,20 @@ def _separate(fitted, fit_group):
     return fitted
 
 
+def _summed_votes(per_track) -> dict:
+    """Frames per value over tracks, from (votes, value) pairs; a track without vote counts
+    gives its value one vote."""
+    out: dict = {}
+    for votes, value in per_track:
+        for k, n in (votes or ({value: 1} if value is not None else {})).items():
+            out[k] = out.get(k, 0) + n
+    return out
+
+
 def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:
-    tags: dict[int, int] = {}
-    for t in tracks:
-        for k, n in (t.tag_votes or ({t.tag_id: 1} if t.tag_id is not None else {})).items():
-            tags[k] = tags.get(k, 0) + n
+    tags = _summed_votes((t.tag_votes, t.tag_id) for t in tracks)
     tag = max(tags, key=lambda k: (tags[k], -k)) if tags else None
-    votes: dict[str, int] = {}
-    for t in tracks:
-        for c, n in (t.code_votes or ({t.iso_code: 1} if t.iso_code else {})).items():
-            votes[c] = votes.get(c, 0) + n
+    votes = _summed_votes((t.code_votes, t.iso_code) for t in tracks)
     code = max(votes, key=lambda c: (votes[c], c)) if votes else None
     code_votes = votes.get(code, 0) if code else 0
     frames = sorted({f for t in tracks for f in t.frames})

@@ -55,8 +55,8 @@ from ..errors import VatError
 from ..io import read_yaml
 from ..model import SIZE_CLASSES
 
-# ISO 668 external sizes (length, width, height), metres.
-# The sizes the simulator builds (length, width, height, m): ISO 668, from the model's table.
+# The sizes the simulator builds: ISO 668 external (length, width, height), metres, from
+# the model's table.
 CONTAINER_SIZES = {k: SIZE_CLASSES[k] for k in ("20ft", "40ft", "40ft_hc")}
 # ISO 6346 size-type codes painted under the container code.
 SIZE_TYPE_CODES = {"20ft": "22G1", "40ft": "42G1", "40ft_hc": "45G1"}
