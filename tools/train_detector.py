@@ -21,13 +21,16 @@ rule) + ``.png`` (the container-owner mask, so undistorted copies get exact boxe
 the real photos of ``yard-photos/train``, holding out every 5th photo by sorted file name
 (:func:`held_out`: never trained on), and trains a small TTFNet/CenterNet-style one-stage
 detector (stride-8 heat map + box distances, GIoU loss) from scratch: stage 1 on
-square crops at the 640-letterbox scale, stage 2 on whole frames at the 320-letterbox
-scale the shipped model runs at (four times cheaper: on a shared 2-core CPU the steps
-are what is short).
+square crops at the 640-letterbox scale, later stages on whole frames at the letterbox
+scale the model runs at (``--input``: 320 up to stage 5, 384 from stage 6; on a shared
+2-core CPU the steps are what is short).  ``--init`` takes a checkpoint (``.pt``) or an
+exported model (``.onnx``, e.g. the shipped one: :func:`net_from_onnx` recovers its
+weights), so a fine-tune needs no file outside the repository.
 
-``export`` writes the ONNX model: input ``images`` (1, 3, 320, 320; ``--size 0``: dynamic) RGB 0..1 letterboxed with
-grey 114 (the YOLOv8 convention), output (1, 5, N) rows cx, cy, w, h, score in input pixels
-(the YOLOv8/YOLO11 layout with one class), peaks already picked by a 3x3 max-pool, and
+``export`` writes the ONNX model: input ``images`` (1, 3, S, S; ``--size`` S, 0: dynamic) RGB 0..1
+letterboxed with grey 114 (the YOLOv8 convention), output (1, 5, N) rows cx, cy, w, h, score in
+input pixels (the YOLOv8/YOLO11 layout with one class), peaks already picked by a 3x3
+max-pool (``--flip``: from the average of the image's and its mirror image's outputs), and
 checks onnxruntime against torch.
 """
 from __future__ import annotations
@@ -312,7 +315,6 @@ CROP = 352
 INPUT = 320
 """The detector's input (letterbox square): the model is exported with this fixed size."""
 SIM_CANVAS = (320, 192)  # a whole letterboxed 16:9 frame (320 x 180), padded to a multiple of 64
-PHOTO_CANVAS = (320, 320)
 PAD_VALUE = 114
 
 
@@ -393,7 +395,9 @@ class Exported:
     """The net plus decoding, as exported: (1, 5, N) rows cx, cy, w, h, score (YOLO layout)."""
 
     @staticmethod
-    def wrap(net):
+    def wrap(net, flip=False):
+        """``flip``: also run the horizontally mirrored image and average the two heat maps
+        and box distances (left and right swapped) before picking peaks."""
         import torch
         from torch import nn
         import torch.nn.functional as F
@@ -406,6 +410,11 @@ class Exported:
             def forward(self, images):
                 heat, dist = self.net(images)
                 heat = torch.sigmoid(heat)
+                if flip:
+                    fh, fd = self.net(torch.flip(images, dims=[3]))
+                    fh, fd = torch.flip(torch.sigmoid(fh), dims=[3]), torch.flip(fd, dims=[3])
+                    heat = (heat + fh) / 2
+                    dist = (dist + fd[:, [2, 1, 0, 3]]) / 2
                 peak = (F.max_pool2d(heat, 3, 1, 1) == heat).to(heat.dtype)
                 score = heat * peak
                 h, w = heat.shape[-2], heat.shape[-1]
@@ -421,6 +430,101 @@ class Exported:
                 return out.flatten(2)
 
         return Deploy(net)
+
+
+def _conv_bn_pairs(net):
+    """Every convolution of ``net`` with the BatchNorm that follows it in its Sequential
+    (None for the heads' last convolutions, which have a bias instead)."""
+    from torch import nn
+    pairs = {}
+    for mod in net.modules():
+        kids = list(mod.children()) if isinstance(mod, nn.Sequential) else []
+        for a, b in zip(kids, kids[1:] + [None]):
+            if isinstance(a, nn.Conv2d):
+                pairs[a] = b if isinstance(b, nn.BatchNorm2d) else None
+    return pairs
+
+
+def net_from_onnx(path, batches):
+    """A trainable ContainerNet recovered from an exported model, so a fine-tune can start
+    from the shipped ``container_detector.onnx`` when no checkpoint is at hand.
+
+    The exporter folds each BatchNorm into its convolution (weight and bias).  The
+    convolutions get the exported weights (matched in execution order, shapes checked); each
+    BatchNorm is re-parameterised around the folded bias with running statistics measured on
+    ``batches`` (a list of (B, 3, H, W) tensors): in eval mode it passes the convolution's
+    output on plus the bias, exactly the exported function, and in train mode batch
+    normalisation gives about the same, so training resumes without a jolt.  A ``--flip``
+    export (metadata ``vat_flip_average``) runs the net twice; the first run's weights are
+    taken.  The recovered net is checked against the file under onnxruntime."""
+    import onnx
+    import torch
+    from onnx import numpy_helper
+    model = onnx.load(str(path))
+    weights = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    nodes = [n for n in model.graph.node if n.op_type == "Conv"]
+    flip = {e.key: e.value for e in model.metadata_props}.get("vat_flip_average") == "1"
+    if flip:  # the net runs twice (the image, its mirror image) with the same weights
+        nodes = nodes[:len(nodes) // 2]
+    net = build_model().eval()
+    pairs = _conv_bn_pairs(net)
+    order = []
+    hooks = [c.register_forward_hook(lambda mod, i, o: order.append(mod)) for c in pairs]
+    with torch.no_grad():
+        net(torch.zeros(1, 3, SIM_CANVAS[1], SIM_CANVAS[0]))
+    for h in hooks:
+        h.remove()
+    if len(order) != len(nodes) or "net.mean" not in weights:
+        raise SystemExit(f"train: {path} is not a ContainerNet export ({len(nodes)} convolutions, expected {len(order)})")
+    folded = {}
+    with torch.no_grad():
+        for conv, node in zip(order, nodes):
+            w = weights[node.input[1]]
+            b = weights[node.input[2]] if len(node.input) > 2 else np.zeros(w.shape[0], np.float32)
+            if tuple(w.shape) != tuple(conv.weight.shape):
+                raise SystemExit(f"train: {path}: convolution {node.name} has weights {w.shape}, "
+                                 f"expected {tuple(conv.weight.shape)}")
+            conv.weight.copy_(torch.from_numpy(np.array(w)))
+            bn = pairs[conv]
+            if bn is None:
+                conv.bias.copy_(torch.from_numpy(np.array(b)))
+                continue
+            folded[conv] = torch.from_numpy(np.array(b))
+            bn.running_mean.zero_(), bn.running_var.fill_(1.0)
+            bn.weight.fill_(math.sqrt(1.0 + bn.eps)), bn.bias.copy_(folded[conv])
+        net.mean.copy_(torch.from_numpy(np.array(weights["net.mean"])))
+        net.std.copy_(torch.from_numpy(np.array(weights["net.std"])))
+        # Running statistics of each convolution's output (eval mode: the exported function).
+        sums = {c: [0.0, 0.0, 0] for c in folded}
+
+        def record(mod, inp, out):
+            s = sums[mod]
+            s[0] = s[0] + out.sum(dim=(0, 2, 3))
+            s[1] = s[1] + (out ** 2).sum(dim=(0, 2, 3))
+            s[2] += out.numel() // out.shape[1]
+        hooks = [c.register_forward_hook(record) for c in folded]
+        for x in batches:
+            net(x)
+        for h in hooks:
+            h.remove()
+        for conv, b in folded.items():
+            s0, s1, n = sums[conv]
+            m = s0 / n
+            v = (s1 / n - m ** 2).clamp(min=1e-6)
+            bn = pairs[conv]
+            bn.running_mean.copy_(m), bn.running_var.copy_(v)
+            bn.weight.copy_(torch.sqrt(v + bn.eps)), bn.bias.copy_(m + b)
+        # The recovered net must be the exported function: checked under onnxruntime.
+        import onnxruntime as ort
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        shape = [v if isinstance(v, int) else INPUT for v in sess.get_inputs()[0].shape]  # dynamic axes: 320
+        x = torch.rand(*shape, generator=torch.Generator().manual_seed(0))
+        ref = Exported.wrap(net, flip=flip).eval()(x).numpy()
+        got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+        worst = float(np.abs(ref[0, 4] - got[0, 4]).max())
+        if worst > 1e-4:
+            raise SystemExit(f"train: the net recovered from {path} differs from it under onnxruntime by {worst:.1e}")
+    return net
 
 
 # ----------------------------------------------------------------------------- data
@@ -600,14 +704,27 @@ def cmd_train(a):
     data = Samples(cache, photos, a.undistort_prob, a.input)
     print(f"train: {len(data.sim)} simulated views, {len(photos)} real photos "
           f"(held out: {len(held)}, every 5th by sorted name)", flush=True)
-    net = build_model()
-    if a.init:
+    rng = np.random.default_rng(SEED)
+    if a.init.endswith(".onnx"):  # the shipped model: weights recovered, BatchNorm re-measured
+        calib = []
+        for _ in range(8):
+            imgs = [augment(*data.sim_sample(int(rng.integers(len(data.sim))), rng), rng, crop=SIM_CANVAS,
+                            jitter=(0.7, 1.4))[0] for _ in range(16)]
+            calib.append(torch.from_numpy(np.stack([im[:, :, ::-1].transpose(2, 0, 1) for im in imgs])
+                                          .astype(np.float32) / 255.0))
+        net = net_from_onnx(a.init, calib)
+        print(f"train: starting from {a.init} (weights recovered from the export, "
+              f"BatchNorm statistics measured on {16 * len(calib)} views)", flush=True)
+    else:
+        net = build_model()
+    if a.init and not a.init.endswith(".onnx"):
         net.load_state_dict(torch.load(a.init, map_location="cpu")["model"])
         print(f"train: starting from {a.init}", flush=True)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"train: ContainerNet, {n_params / 1e6:.2f} M parameters", flush=True)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
-    rng = np.random.default_rng(SEED)
+    # Whole frames at the input scale: a 16:9 frame padded to a multiple of 64 (320: 320 x 192), photos square.
+    sim_canvas, photo_canvas = (a.input, -(-round(a.input * 9 / 16) // 64) * 64), (a.input, a.input)
     budget = a.minutes * 60
     t0 = time.time()
     step, seen = 0, 0
@@ -628,8 +745,8 @@ def cmd_train(a):
         if a.crop:  # stage 1: square crops of the letterboxed scale
             canvas, bsz, jitter = (a.crop, a.crop), a.batch, (0.55, 1.5)
         else:  # whole frames
-            canvas = PHOTO_CANVAS if photo_batch else SIM_CANVAS
-            bsz = a.batch if photo_batch else int(a.batch * PHOTO_CANVAS[1] / SIM_CANVAS[1])
+            canvas = photo_canvas if photo_batch else sim_canvas
+            bsz = a.batch if photo_batch else int(a.batch * photo_canvas[1] / sim_canvas[1])
             jitter = (0.7, 1.4)
         for _ in range(bsz):
             if photo_batch:
@@ -651,7 +768,7 @@ def cmd_train(a):
         opt.step()
         step += 1
         seen += bsz
-        log_l.append((float(l_heat), float(l_box)))
+        log_l.append((l_heat.item(), l_box.item()))
         if step % 25 == 0:
             lh, lb = np.mean(log_l, axis=0)
             log_l = []
@@ -683,7 +800,7 @@ def cmd_export(a):
     net = build_model()
     net.load_state_dict(ck["model"])
     net.eval()
-    dep = Exported.wrap(net).eval()
+    dep = Exported.wrap(net, flip=a.flip).eval()
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     size = a.size
@@ -695,6 +812,7 @@ def cmd_export(a):
     # (dynamo=False: the TorchScript exporter gives one plain graph; fixed input size unless --size 0.)
     m = onnx.load(str(tmp))
     meta = {"vat_layout": "yolo", "vat_container_class": "0", "vat_input_size": str(size or "dynamic"), "vat_stride": str(STRIDE),
+            "vat_flip_average": str(int(a.flip)),
             "names": "{0: 'container'}", "description": "vat ContainerNet container detector (tools/train_detector.py)"}
     for k, v in meta.items():
         e = m.metadata_props.add()
@@ -752,7 +870,7 @@ def main(argv=None):
     t.add_argument("--box-weight", type=float, default=5.0)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--name", default="ckpt", help="checkpoint name in the cache folder")
-    t.add_argument("--init", default="", help="start from this checkpoint (a stage-1 run)")
+    t.add_argument("--init", default="", help="start from this checkpoint (.pt), or from an exported model (.onnx, e.g. the shipped one)")
     t.add_argument("--warmup", type=int, default=200)
     t.add_argument("--input", type=int, default=INPUT, help="letterbox scale the samples are drawn at (stage 1: 640)")
     t.add_argument("--crop", type=int, default=0, help="square crops of this size (stage 1: 352); 0: whole frames")
@@ -761,6 +879,7 @@ def main(argv=None):
     e.add_argument("--out", default=str(ROOT / "vat" / "models" / "container_detector.onnx"))
     e.add_argument("--name", default="ckpt")
     e.add_argument("--size", type=int, default=INPUT, help="fixed square input (0: dynamic height and width)")
+    e.add_argument("--flip", action="store_true", help="average the image's and its mirror's outputs (twice the time)")
     a = ap.parse_args(argv)
     {"render": cmd_render, "train": cmd_train, "export": cmd_export}[a.cmd](a)
 
