@@ -36,6 +36,23 @@ def test_shipped_model_finds_the_containers(detected):
     assert scores["overall"]["AP"] >= 0.5, scores["overall"]
 
 
+def test_384_model_finds_the_containers(tiny_workspace, tmp_path):
+    """The second shipped model (384x384 input, flip-averaged graph) runs through the same
+    runtime and finds the containers of a rendered survey."""
+    model = SHIPPED_MODEL.with_name("container_detector_384.onnx")
+    assert model.is_file() and model.stat().st_size < 30e6
+    det = Detector(DetectConfig(model=str(model)))
+    assert det.meta.get("vat_input_size") == "384" and det.meta.get("vat_flip_average") == "1"
+    ws = tmp_path / "ws"
+    shutil.copytree(tiny_workspace / "survey", ws / "survey")
+    shutil.copytree(tiny_workspace / "truth", ws / "truth")
+    res = detect_workspace(ws, DetectConfig(model=str(model)), log=lambda *a: None)
+    assert res["images"] == 30 and res["detections"] > 0
+    scores = evaluate_detections(ws)
+    assert scores["overall"]["AP50"] >= 0.8, scores["overall"]
+    assert scores["overall"]["AP"] >= 0.5, scores["overall"]
+
+
 def test_results_format(detected):
     ws, _, _ = detected
     truth = json.loads((ws / "truth" / "boxes.json").read_text())
