@@ -147,13 +147,12 @@ def test_nms():
 
 # ------------------------------------------------------------------ YOLO export layout
 
-onnx = pytest.importorskip("onnx", reason="onnx (dev-only) builds the test models")
-from onnx import TensorProto, helper, numpy_helper  # noqa: E402
-
-
 def _const_model(path, out: np.ndarray, names=None, input_shape=(1, 3, "h", "w"), meta=None):
     """An ONNX model whose output is the fixed tensor ``out`` (plus 0 * mean(images), so it
-    depends on its input)."""
+    depends on its input).  Built with ``onnx`` (a dev extra); only the tests that build
+    models need it."""
+    onnx = pytest.importorskip("onnx", reason="onnx (a dev extra) builds the test models")
+    from onnx import TensorProto, helper, numpy_helper
     nodes = [
         helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0),
         helper.make_node("Constant", [], ["zero"], value=numpy_helper.from_array(np.array(0, np.float32))),
