@@ -314,7 +314,14 @@ STRIDE = 8
 CROP = 352
 INPUT = 320
 """The detector's input (letterbox square): the model is exported with this fixed size."""
-SIM_CANVAS = (320, 192)  # a whole letterboxed 16:9 frame (320 x 180), padded to a multiple of 64
+
+
+def frame_canvas(size: int) -> tuple[int, int]:
+    """A whole 16:9 frame letterboxed to ``size``, its height padded to a multiple of 64."""
+    return size, -(-round(size * 9 / 16) // 64) * 64
+
+
+SIM_CANVAS = frame_canvas(INPUT)  # (320, 192): 320 x 180 padded
 PAD_VALUE = 114
 
 
@@ -432,6 +439,22 @@ class Exported:
         return Deploy(net)
 
 
+def onnxruntime_gap(dep, sess, x) -> tuple[float, float, int, int]:
+    """How far onnxruntime's ``sess`` is from the torch module ``dep`` on input ``x``:
+    (largest score difference, largest box difference relative to its size in pixels,
+    peak cells tie-broken differently, cells).  float32 holds 600 px to about 6e-5 px; a
+    3x3 peak whose neighbour ties to within rounding may be picked by one runtime and not
+    the other: those cells are counted, not compared."""
+    import torch
+    with torch.no_grad():
+        ref = dep(x).numpy()
+    got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
+    flip = (ref[0, 4] > 0) != (got[0, 4] > 0)
+    score = float(np.abs(ref[0, 4] - got[0, 4])[~flip].max())
+    box = float((np.abs(ref[0, :4] - got[0, :4]) / np.maximum(1.0, np.abs(ref[0, :4]))).max())
+    return score, box, int(flip.sum()), flip.size
+
+
 def _conv_bn_pairs(net):
     """Every convolution of ``net`` with the BatchNorm that follows it in its Sequential
     (None for the heads' last convolutions, which have a bias instead)."""
@@ -519,11 +542,10 @@ def net_from_onnx(path, batches):
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         shape = [v if isinstance(v, int) else INPUT for v in sess.get_inputs()[0].shape]  # dynamic axes: 320
         x = torch.rand(*shape, generator=torch.Generator().manual_seed(0))
-        ref = Exported.wrap(net, flip=flip).eval()(x).numpy()
-        got = sess.run(None, {sess.get_inputs()[0].name: x.numpy()})[0]
-        worst = float(np.abs(ref[0, 4] - got[0, 4]).max())
-        if worst > 1e-4:
-            raise SystemExit(f"train: the net recovered from {path} differs from it under onnxruntime by {worst:.1e}")
+        worst, _, ties, _ = onnxruntime_gap(Exported.wrap(net, flip=flip).eval(), sess, x)
+        if worst > 1e-4 or ties:
+            raise SystemExit(f"train: the net recovered from {path} differs from it under onnxruntime "
+                             f"(scores by {worst:.1e}, {ties} peaks)")
     return net
 
 
@@ -577,6 +599,11 @@ class Samples:
         img = cv2.imread(str(p))
         boxes, _ = photo_boxes(p)
         return img, boxes, np.zeros((0, 4), np.float32), self.input_size / max(img.shape[:2])
+
+
+def to_input(img) -> np.ndarray:
+    """A BGR uint8 image as the network's input: RGB 0..1, channels first."""
+    return img[:, :, ::-1].transpose(2, 0, 1).astype(np.float32) / 255.0
 
 
 def augment(img, boxes, ignore, base_scale, rng, crop=(CROP, CROP), jitter=(0.55, 1.5)):
@@ -710,21 +737,19 @@ def cmd_train(a):
         for _ in range(8):
             imgs = [augment(*data.sim_sample(int(rng.integers(len(data.sim))), rng), rng, crop=SIM_CANVAS,
                             jitter=(0.7, 1.4))[0] for _ in range(16)]
-            calib.append(torch.from_numpy(np.stack([im[:, :, ::-1].transpose(2, 0, 1) for im in imgs])
-                                          .astype(np.float32) / 255.0))
+            calib.append(torch.from_numpy(np.stack([to_input(im) for im in imgs])))
         net = net_from_onnx(a.init, calib)
         print(f"train: starting from {a.init} (weights recovered from the export, "
               f"BatchNorm statistics measured on {16 * len(calib)} views)", flush=True)
     else:
         net = build_model()
-    if a.init and not a.init.endswith(".onnx"):
-        net.load_state_dict(torch.load(a.init, map_location="cpu")["model"])
-        print(f"train: starting from {a.init}", flush=True)
+        if a.init:
+            net.load_state_dict(torch.load(a.init, map_location="cpu")["model"])
+            print(f"train: starting from {a.init}", flush=True)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"train: ContainerNet, {n_params / 1e6:.2f} M parameters", flush=True)
     opt = torch.optim.AdamW(net.parameters(), lr=a.lr, weight_decay=1e-4)
-    # Whole frames at the input scale: a 16:9 frame padded to a multiple of 64 (320: 320 x 192), photos square.
-    sim_canvas, photo_canvas = (a.input, -(-round(a.input * 9 / 16) // 64) * 64), (a.input, a.input)
+    sim_canvas, photo_canvas = frame_canvas(a.input), (a.input, a.input)  # whole frames; photos square
     budget = a.minutes * 60
     t0 = time.time()
     step, seen = 0, 0
@@ -755,7 +780,7 @@ def cmd_train(a):
                 s = data.sim_sample(int(rng.integers(len(data.sim))), rng)
             img, boxes, ignore = augment(*s, rng, crop=canvas, jitter=jitter)
             ht, ig, rt, rw = targets(boxes, ignore, canvas)
-            imgs.append(img[:, :, ::-1].transpose(2, 0, 1).astype(np.float32) / 255.0)
+            imgs.append(to_input(img))
             hts.append(ht), igs.append(ig), rts.append(rt), rws.append(rw)
         x = torch.from_numpy(np.stack(imgs))
         heat, dist = net(x)
@@ -821,21 +846,12 @@ def cmd_export(a):
     onnx.save(m, str(tmp))
     os.replace(tmp, out)
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    # Scores: absolute difference (0..1); boxes: relative to their size in pixels (float32
-    # holds 600 px to about 6e-5 px).  A 3x3 peak whose neighbour ties to within rounding
-    # may be picked by one runtime and not the other: those cells are counted, not compared.
     worst_score = worst_box = 0.0
     flips = cells = 0
     for k, hw in enumerate([(size, size)] if size else [(640, 640), (352, 640)]):
         xi = torch.rand(1, 3, *hw, generator=torch.Generator().manual_seed(k + 1))
-        with torch.no_grad():
-            ref = dep(xi).numpy()
-        got = sess.run(None, {"images": xi.numpy()})[0]
-        flip = (ref[0, 4] > 0) != (got[0, 4] > 0)
-        flips += int(flip.sum())
-        cells += flip.size
-        worst_score = max(worst_score, float(np.abs(ref[0, 4] - got[0, 4])[~flip].max()))
-        worst_box = max(worst_box, float((np.abs(ref[0, :4] - got[0, :4]) / np.maximum(1.0, np.abs(ref[0, :4]))).max()))
+        score, box, f, c = onnxruntime_gap(dep, sess, xi)
+        worst_score, worst_box, flips, cells = max(worst_score, score), max(worst_box, box), flips + f, cells + c
     worst = max(worst_score, worst_box)
     print(f"export: {out} ({out.stat().st_size / 1e6:.2f} MB), onnxruntime vs torch: scores within {worst_score:.1e}, "
           f"boxes within {worst_box:.1e} (relative), {flips} of {cells} peak cells tie-broken differently")
