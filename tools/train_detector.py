@@ -30,7 +30,8 @@ weights), so a fine-tune needs no file outside the repository.
 ``export`` writes the ONNX model: input ``images`` (1, 3, S, S; ``--size`` S, 0: dynamic) RGB 0..1
 letterboxed with grey 114 (the YOLOv8 convention), output (1, 5, N) rows cx, cy, w, h, score in
 input pixels (the YOLOv8/YOLO11 layout with one class), peaks already picked by a 3x3
-max-pool (``--flip``: from the average of the image's and its mirror image's outputs), and
+max-pool (``--flip``: from the average of the image's and its mirror image's outputs;
+``--scales``: also of the outputs at smaller input sizes, brought to the input's grid), and
 checks onnxruntime against torch.
 """
 from __future__ import annotations
@@ -175,6 +176,27 @@ def random_scene(seed: int) -> dict:
     return _scene_doc(f"train{seed:04d}", int(seed * 7 + 1), rng, containers, occluders, max_stack_prob=0.5)
 
 
+def distractor_scene(seed: int) -> dict:
+    """A random yard (as ``random_scene``) with 3 to 8 more boxes of container size that are
+    not containers (cabins, sheds, plain crates, any colour): hard negatives.  The views of
+    such a scene are aimed at one of those boxes more often than at a container."""
+    doc = random_scene(seed)
+    doc["name"] = f"distract{seed:04d}"
+    rng = np.random.default_rng([SEED, seed, 3])
+    taken = [(c["center"][0], c["center"][1], CONTAINER_SIZES[c["size"]][0] / 2 + 0.3) for c in doc["containers"]]
+    taken += [(o["center"][0], o["center"][1], 1.5) for o in doc["occluders"]]
+    for _ in range(rng.integers(3, 9)):
+        x, y = rng.uniform(-24, 24, 2)
+        L = float(rng.uniform(1.5, 6.5))
+        if not all(np.hypot(x - a, y - b) > L / 2 + 0.5 + r for a, b, r in taken) or np.hypot(x, y) < L / 2 + 2:
+            continue
+        taken.append((x, y, L / 2 + 0.5))
+        doc["occluders"].append({"type": "box", "center": [float(x), float(y)], "yaw_deg": float(rng.uniform(0, 180)),
+                                 "color": _color(rng) if rng.random() < 0.6 else str(rng.choice(["white", "grey"])),
+                                 "size": [L, float(rng.uniform(1.2, 3.0)), float(rng.uniform(1.2, 3.2))]})
+    return doc
+
+
 def packed_scene(seed: int) -> dict:
     """A packed yard: a lane with a long tight row on each side, as real yards are stacked.
     Each row stands side by side (door ends towards the lane) or end to end (long sides
@@ -241,7 +263,7 @@ def _render_scene(args):
     out_dir = Path(cache) / "sim"
     if (out_dir / f"{idx:04d}_{views - 1:02d}.json").exists():
         return idx, 0
-    doc = packed_scene(idx) if layout == "packed" else random_scene(idx)
+    doc = {"packed": packed_scene, "distractors": distractor_scene}.get(layout, random_scene)(idx)
     rng = np.random.default_rng([SEED, idx, 1])
     lane = doc.pop("lane", None)
     scene = parse_scene({k: v for k, v in doc.items() if k != "stack_prob"}, f"{layout} scene {idx}")
@@ -255,9 +277,13 @@ def _render_scene(args):
     for v in range(views):
         cam = CAMERA_NAMES[rng.integers(5)]
         rc = rig[cam]
+        boxes = [o.center for o in scene.occluders if o.type == "box"]
         for _ in range(50):
-            target = scene.containers[rng.integers(len(scene.containers))].center if rng.random() < 0.9 else \
-                rng.uniform(-20, 20, 2)
+            if layout == "distractors" and boxes and rng.random() < 0.6:
+                target = boxes[rng.integers(len(boxes))]
+            else:
+                target = scene.containers[rng.integers(len(scene.containers))].center if rng.random() < 0.9 else \
+                    rng.uniform(-20, 20, 2)
             d, bearing = rng.uniform(2.5, 26), rng.uniform(0, 2 * np.pi)
             pos = np.array(target) + d * np.array([np.cos(bearing), np.sin(bearing)])
             if all(np.linalg.norm(pos - c) > r for c, r in zip(centres, radii)):
@@ -402,9 +428,13 @@ class Exported:
     """The net plus decoding, as exported: (1, 5, N) rows cx, cy, w, h, score (YOLO layout)."""
 
     @staticmethod
-    def wrap(net, flip=False):
+    def wrap(net, flip=False, size=0, scales=()):
         """``flip``: also run the horizontally mirrored image and average the two heat maps
-        and box distances (left and right swapped) before picking peaks."""
+        and box distances (left and right swapped) before picking peaks.  ``scales``
+        (smaller square inputs, multiples of 64, for a fixed input ``size``): also run the
+        image resized to each (bilinear), bring its heat map and box distances back to the
+        input's stride-8 grid (bilinear; distances times size / scale) and average them in
+        too: multi-scale testing, peaks picked once from the average."""
         import torch
         from torch import nn
         import torch.nn.functional as F
@@ -414,7 +444,7 @@ class Exported:
                 super().__init__()
                 self.net = net
 
-            def forward(self, images):
+            def one(self, images):
                 heat, dist = self.net(images)
                 heat = torch.sigmoid(heat)
                 if flip:
@@ -422,6 +452,17 @@ class Exported:
                     fh, fd = torch.flip(torch.sigmoid(fh), dims=[3]), torch.flip(fd, dims=[3])
                     heat = (heat + fh) / 2
                     dist = (dist + fd[:, [2, 1, 0, 3]]) / 2
+                return heat, dist
+
+            def forward(self, images):
+                heat, dist = self.one(images)
+                grid = (heat.shape[-2], heat.shape[-1])
+                for s in scales:
+                    sh, sd = self.one(F.interpolate(images, size=(s, s), mode="bilinear", align_corners=False))
+                    heat = heat + F.interpolate(sh, size=grid, mode="bilinear", align_corners=False)
+                    dist = dist + F.interpolate(sd, size=grid, mode="bilinear", align_corners=False) * (size / s)
+                if scales:
+                    heat, dist = heat / (1 + len(scales)), dist / (1 + len(scales))
                 peak = (F.max_pool2d(heat, 3, 1, 1) == heat).to(heat.dtype)
                 score = heat * peak
                 h, w = heat.shape[-2], heat.shape[-1]
@@ -486,9 +527,12 @@ def net_from_onnx(path, batches):
     model = onnx.load(str(path))
     weights = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
     nodes = [n for n in model.graph.node if n.op_type == "Conv"]
-    flip = {e.key: e.value for e in model.metadata_props}.get("vat_flip_average") == "1"
-    if flip:  # the net runs twice (the image, its mirror image) with the same weights
-        nodes = nodes[:len(nodes) // 2]
+    meta = {e.key: e.value for e in model.metadata_props}
+    flip = meta.get("vat_flip_average") == "1"
+    size, *scales = [int(v) for v in meta.get("vat_scales", "0").split(",")]
+    # The net runs once per scale, twice with --flip (the image, its mirror image), with the
+    # same weights: the first run's are taken.
+    nodes = nodes[:len(nodes) // ((1 + flip) * (1 + len(scales)))]
     net = build_model().eval()
     pairs = _conv_bn_pairs(net)
     order = []
@@ -542,7 +586,7 @@ def net_from_onnx(path, batches):
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         shape = [v if isinstance(v, int) else INPUT for v in sess.get_inputs()[0].shape]  # dynamic axes: 320
         x = torch.rand(*shape, generator=torch.Generator().manual_seed(0))
-        worst, _, ties, _ = onnxruntime_gap(Exported.wrap(net, flip=flip).eval(), sess, x)
+        worst, _, ties, _ = onnxruntime_gap(Exported.wrap(net, flip=flip, size=size, scales=scales).eval(), sess, x)
         if worst > 1e-4 or ties:
             raise SystemExit(f"train: the net recovered from {path} differs from it under onnxruntime "
                              f"(scores by {worst:.1e}, {ties} peaks)")
@@ -825,10 +869,13 @@ def cmd_export(a):
     net = build_model()
     net.load_state_dict(ck["model"])
     net.eval()
-    dep = Exported.wrap(net, flip=a.flip).eval()
+    size = a.size
+    scales = [int(v) for v in a.scales.split(",")] if a.scales else []
+    if scales and (not size or any(s % 64 or not 64 <= s < size for s in scales)):
+        raise SystemExit("export: --scales needs a fixed --size and smaller multiples of 64")
+    dep = Exported.wrap(net, flip=a.flip, size=size, scales=scales).eval()
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    size = a.size
     x = torch.rand(1, 3, size or 640, size or 640, generator=torch.Generator().manual_seed(0))
     tmp = out.with_suffix(".tmp.onnx")
     torch.onnx.export(dep, (x,), str(tmp), input_names=["images"], output_names=["output0"], opset_version=17,
@@ -837,7 +884,7 @@ def cmd_export(a):
     # (dynamo=False: the TorchScript exporter gives one plain graph; fixed input size unless --size 0.)
     m = onnx.load(str(tmp))
     meta = {"vat_layout": "yolo", "vat_container_class": "0", "vat_input_size": str(size or "dynamic"), "vat_stride": str(STRIDE),
-            "vat_flip_average": str(int(a.flip)),
+            "vat_flip_average": str(int(a.flip)), **({"vat_scales": ",".join(map(str, [size] + scales))} if scales else {}),
             "names": "{0: 'container'}", "description": "vat ContainerNet container detector (tools/train_detector.py)"}
     for k, v in meta.items():
         e = m.metadata_props.add()
@@ -873,8 +920,9 @@ def main(argv=None):
     r.add_argument("--views", type=int, default=10)
     r.add_argument("--scale", type=float, default=0.4)
     r.add_argument("--workers", type=int, default=1)
-    r.add_argument("--layout", choices=["random", "packed"], default="random",
-                   help="random yards, or packed yards (tight rows along a lane, views from the lane)")
+    r.add_argument("--layout", choices=["random", "packed", "distractors"], default="random",
+                   help="random yards, packed yards (tight rows along a lane, views from the lane), or random yards "
+                        "with more container-sized boxes that are not containers, the views mostly aimed at them")
     t = sub.add_parser("train")
     t.add_argument("--cache", default="/tmp/vat_det_cache")
     t.add_argument("--photos", default=str(PHOTOS))
@@ -896,6 +944,8 @@ def main(argv=None):
     e.add_argument("--name", default="ckpt")
     e.add_argument("--size", type=int, default=INPUT, help="fixed square input (0: dynamic height and width)")
     e.add_argument("--flip", action="store_true", help="average the image's and its mirror's outputs (twice the time)")
+    e.add_argument("--scales", default="", help="also run the image at these smaller sizes (e.g. 384,320) and "
+                                                 "average the outputs on the input's grid (multi-scale testing)")
     a = ap.parse_args(argv)
     {"render": cmd_render, "train": cmd_train, "export": cmd_export}[a.cmd](a)
 
