@@ -66,3 +66,27 @@ def test_tags_and_codes_on_plain_images(tmp_path):
     assert json.loads((tmp_path / "codes.json").read_text())["images"][0]["file_name"] == src.name
     r = run("tags", "--images", tmp_path / "nowhere", "--out", tmp_path / "x.json")
     assert r.returncode == 2 and "image folder not found" in r.stderr
+
+
+def test_vat_error_survives_a_worker_process():
+    """Render workers raise VatError; it must cross the process boundary intact, not as an
+    unpicklable error that hangs the pool."""
+    import multiprocessing as mp
+    import pickle
+
+    from vat.errors import VatError
+    e = pickle.loads(pickle.dumps(VatError("scene.yaml", "containers A and B overlap")))
+    assert (type(e), e.where, e.message, str(e)) == (VatError, "scene.yaml", "containers A and B overlap",
+                                                     "scene.yaml: containers A and B overlap")
+    with mp.get_context("fork").Pool(1) as pool:
+        try:
+            pool.apply(_raise_vat_error)
+        except VatError as got:
+            assert str(got) == "frame 3: no image"
+        else:
+            raise AssertionError("no error")
+
+
+def _raise_vat_error():
+    from vat.errors import VatError
+    raise VatError("frame 3", "no image")

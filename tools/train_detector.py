@@ -52,6 +52,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from vat import iso6346  # noqa: E402
+from vat.errors import VatError  # noqa: E402
 from vat.geometry import make_T, rot_x, rot_y, rot_z  # noqa: E402
 from vat.simulate import build_world, labelled_boxes, view_truncation  # noqa: E402
 from vat.simulate.render import Box, render  # noqa: E402
@@ -266,7 +267,11 @@ def _render_scene(args):
     doc = {"packed": packed_scene, "distractors": distractor_scene}.get(layout, random_scene)(idx)
     rng = np.random.default_rng([SEED, idx, 1])
     lane = doc.pop("lane", None)
-    scene = parse_scene({k: v for k, v in doc.items() if k != "stack_prob"}, f"{layout} scene {idx}")
+    try:
+        scene = parse_scene({k: v for k, v in doc.items() if k != "stack_prob"}, f"{layout} scene {idx}")
+    except VatError as e:  # the generator's rare unusable draw (e.g. two containers overlapping)
+        print(f"render: skipped {e}", flush=True)
+        return idx, 0
     world = build_world(scene)
     _add_stacks(world, scene, doc, rng)
     rig = spot_cam_rig(scale)

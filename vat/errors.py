@@ -8,3 +8,6 @@ class VatError(Exception):
         self.where = str(where)
         self.message = message
         super().__init__(f"{self.where}: {message}")
+
+    def __reduce__(self):  # picklable, so it crosses from a worker process intact
+        return (type(self), (self.where, self.message))
