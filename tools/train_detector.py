@@ -807,7 +807,7 @@ def cmd_train(a):
     net.train()
     while True:
         el = time.time() - t0
-        frac = min(el / budget, 1.0)
+        frac = min(el / budget, 1.0) if budget > 0 else 1.0  # --minutes 0: save the start point
         if frac >= 1.0:
             break
         # Warm-up then cosine decay over the time budget (the schedule follows wall time).
@@ -931,7 +931,8 @@ def main(argv=None):
     t = sub.add_parser("train")
     t.add_argument("--cache", default="/tmp/vat_det_cache")
     t.add_argument("--photos", default=str(PHOTOS))
-    t.add_argument("--minutes", type=float, default=40.0)
+    t.add_argument("--minutes", type=float, default=40.0,
+                   help="wall-time budget; 0 saves the start point (with --init X.onnx: the export as a checkpoint)")
     t.add_argument("--batch", type=int, default=16)
     t.add_argument("--lr", type=float, default=3e-3)
     t.add_argument("--photo-frac", type=float, default=0.3)
