@@ -36,13 +36,19 @@ def test_shipped_model_finds_the_containers(detected):
     assert scores["overall"]["AP"] >= 0.5, scores["overall"]
 
 
-def test_384_model_finds_the_containers(tiny_workspace, tmp_path):
-    """The second shipped model (384x384 input, flip-averaged graph) runs through the same
-    runtime and finds the containers of a rendered survey."""
-    model = SHIPPED_MODEL.with_name("container_detector_384.onnx")
+@pytest.mark.parametrize("name, meta", [
+    ("container_detector_384.onnx", {"vat_input_size": "384", "vat_flip_average": "1"}),
+    ("container_detector_448.onnx", {"vat_input_size": "448", "vat_flip_average": "1", "vat_scales": "448,384,320"}),
+])
+def test_other_shipped_models_find_the_containers(tiny_workspace, tmp_path, name, meta):
+    """The other shipped models (384x384 flip-averaged; 448x448 flip-averaged and
+    multi-scale, its graph also running the image at 384 and 320) run through the same
+    runtime and find the containers of a rendered survey."""
+    model = SHIPPED_MODEL.with_name(name)
     assert model.is_file() and model.stat().st_size < 30e6
     det = Detector(DetectConfig(model=str(model)))
-    assert det.meta.get("vat_input_size") == "384" and det.meta.get("vat_flip_average") == "1"
+    assert {k: det.meta.get(k) for k in meta} == meta
+    assert det.size == (int(meta["vat_input_size"]),) * 2
     ws = tmp_path / "ws"
     shutil.copytree(tiny_workspace / "survey", ws / "survey")
     shutil.copytree(tiny_workspace / "truth", ws / "truth")

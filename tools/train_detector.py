@@ -16,13 +16,16 @@ distractor boxes that are not containers: cars, pallets, scaffolding, sheds) and
 random robot views through :mod:`vat.simulate` at reduced resolution (``--scale``), writing
 ``cache/sim/<scene>_<view>.jpg`` + ``.json`` (fisheye visible boxes by the thesis' 20 %
 rule) + ``.png`` (the container-owner mask, so undistorted copies get exact boxes).
+``--layout packed`` draws tight rows along a lane, ``--layout distractors`` random yards
+with more container-sized boxes that are not containers, the views mostly aimed at them
+(hard negatives).
 
 ``train`` mixes those views (raw fisheye, and undistorted with vat.undistort's default) with
 the real photos of ``yard-photos/train``, holding out every 5th photo by sorted file name
 (:func:`held_out`: never trained on), and trains a small TTFNet/CenterNet-style one-stage
 detector (stride-8 heat map + box distances, GIoU loss) from scratch: stage 1 on
 square crops at the 640-letterbox scale, later stages on whole frames at the letterbox
-scale the model runs at (``--input``: 320 up to stage 5, 384 from stage 6; on a shared
+scale the model runs at (``--input``: 320 up to stage 5, 384 for stage 6, 448 for stage 7; on a shared
 2-core CPU the steps are what is short).  ``--init`` takes a checkpoint (``.pt``) or an
 exported model (``.onnx``, e.g. the shipped one: :func:`net_from_onnx` recovers its
 weights), so a fine-tune needs no file outside the repository.
