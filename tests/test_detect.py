@@ -30,6 +30,8 @@ def detected(tiny_workspace, tmp_path_factory):
 def test_shipped_model_finds_the_containers(detected):
     ws, res, lines = detected
     assert SHIPPED_MODEL.is_file() and SHIPPED_MODEL.stat().st_size < 30e6
+    meta = Detector(DetectConfig()).meta  # stage 7: flip-averaged, multi-scale
+    assert (meta.get("vat_input_size"), meta.get("vat_flip_average"), meta.get("vat_scales")) == ("448", "1", "448,384,320")
     assert res["images"] == 30 and res["detections"] > 0 and any("30/30" in line for line in lines)
     scores = evaluate_detections(ws)
     assert scores["overall"]["AP50"] >= 0.8, scores["overall"]
@@ -38,12 +40,12 @@ def test_shipped_model_finds_the_containers(detected):
 
 @pytest.mark.parametrize("name, meta", [
     ("container_detector_384.onnx", {"vat_input_size": "384", "vat_flip_average": "1"}),
-    ("container_detector_448.onnx", {"vat_input_size": "448", "vat_flip_average": "1", "vat_scales": "448,384,320"}),
+    ("container_detector.onnx", {"vat_input_size": "320"}),
 ])
 def test_other_shipped_models_find_the_containers(tiny_workspace, tmp_path, name, meta):
-    """The other shipped models (384x384 flip-averaged; 448x448 flip-averaged and
-    multi-scale, its graph also running the image at 384 and 320) run through the same
-    runtime and find the containers of a rendered survey."""
+    """The other shipped models (stage 6: 384x384 flip-averaged; stage 5: 320x320, the
+    default before) run through the same runtime and find the containers of a rendered
+    survey."""
     model = SHIPPED_MODEL.with_name(name)
     assert model.is_file() and model.stat().st_size < 30e6
     det = Detector(DetectConfig(model=str(model)))

@@ -3,9 +3,11 @@ image on this CPU.
 
     python tools/bench_detect.py [--model PATH] [--runs 30] [--image survey.jpg]
 
-The shipped model has a fixed 320x320 input; for the 640x640 figure export a copy with
-dynamic input (``python tools/train_detector.py export --size 0 --out /tmp/dyn.onnx``)
-and pass ``--model /tmp/dyn.onnx`` (it then runs at ``DetectConfig.input_size``, 640).
+The shipped model has a fixed 448x448 input (its graph also runs the image at 384 and
+320); for a 640x640 figure export a copy with dynamic input (``python
+tools/train_detector.py export --name stage7 --size 0 --flip --out /tmp/dyn.onnx``; multi-scale
+needs a fixed size) and pass ``--model /tmp/dyn.onnx`` (it then runs at
+``DetectConfig.input_size``, 640).
 
 Prints the median and 90th percentile of: the onnxruntime call alone on the model input,
 the whole detector call on a 1920x1080 image (letterbox + model + decoding + NMS), the

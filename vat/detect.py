@@ -16,9 +16,12 @@ suppression at ``nms_iou`` (0.5), and the boxes are scaled back to the image.
 
 Models
 ------
-* The shipped model ``vat/models/container_detector.onnx`` (see its model card
-  ``container_detector.md``; trained by ``tools/train_detector.py``); its input is fixed
-  at 320x320, so ``input_size`` does not apply to it.
+* The shipped model ``vat/models/container_detector_448.onnx`` (stage 7 of its model
+  card ``container_detector.md``; trained by ``tools/train_detector.py``); its input is
+  fixed at 448x448 (its graph also runs the image at 384 and 320 and averages), so
+  ``input_size`` does not apply to it.  The earlier ones ship beside it:
+  ``container_detector.onnx`` (320x320, stage 5, the default before) and
+  ``container_detector_384.onnx`` (stage 6).
 * Your own: ``detect.model: /path/to/model.onnx`` (config) or ``--set detect.model=...``.
   Accepted layout: the YOLOv8 / YOLO11 ONNX export (``yolo export format=onnx``): one
   input (1, 3, H, W), first output (1, 4 + nc, N) (or transposed (1, N, 4 + nc)) with
@@ -46,7 +49,7 @@ from .io import write_json
 from .survey import CAMERA_NAMES, image_id, load_survey, read_image
 from .undistort import undistorter
 
-SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "container_detector.onnx"
+SHIPPED_MODEL = Path(__file__).resolve().parent / "models" / "container_detector_448.onnx"
 DETECTIONS_DIR = "detections"
 IMAGE_MODES = ("fisheye", "undistorted")
 DEFAULT_IMAGE_MODE = "fisheye"
