@@ -281,14 +281,14 @@ def _render_scene(args):
     rays = {}
     centres = [np.array(c.center) for c in scene.containers] + [np.array(o.center) for o in scene.occluders]
     radii = [max(c.size[:2]) / 2 + 0.6 for c in scene.containers] + [2.5] * len(scene.occluders)
+    crates = [o.center for o in scene.occluders if o.type == "box"]  # what distractor views aim at
     n = 0
     for v in range(views):
         cam = CAMERA_NAMES[rng.integers(5)]
         rc = rig[cam]
-        boxes = [o.center for o in scene.occluders if o.type == "box"]
         for _ in range(50):
-            if layout == "distractors" and boxes and rng.random() < 0.6:
-                target = boxes[rng.integers(len(boxes))]
+            if layout == "distractors" and crates and rng.random() < 0.6:
+                target = crates[rng.integers(len(crates))]
             else:
                 target = scene.containers[rng.integers(len(scene.containers))].center if rng.random() < 0.9 else \
                     rng.uniform(-20, 20, 2)
@@ -473,7 +473,7 @@ class Exported:
                     heat, dist = heat / (1 + len(scales)), dist / (1 + len(scales))
                 peak = (F.max_pool2d(heat, 3, 1, 1) == heat).to(heat.dtype)
                 score = heat * peak
-                h, w = heat.shape[-2], heat.shape[-1]
+                h, w = grid
                 ys = (torch.arange(h, dtype=heat.dtype) + 0.5) * STRIDE - 0.5
                 xs = (torch.arange(w, dtype=heat.dtype) + 0.5) * STRIDE - 0.5
                 gy = ys.view(1, h, 1).expand(1, h, w)
