@@ -116,6 +116,14 @@ def cmd_import(args):
     if args.kind == "strecha":
         from .import_strecha import import_strecha
         import_strecha(args.source, args.workspace, scale=args.scale, log=_log)
+    elif args.kind == "rosbag":
+        from .importers.rosbag import import_rosbag
+        import_rosbag(args.source, args.workspace, cameras=args.cameras, pose_frame=args.pose_frame,
+                      max_skew=args.max_skew, log=_log)
+    elif args.kind == "spot":
+        from .importers.spot import import_spot
+        import_spot(args.source, args.workspace, cameras=args.cameras, pose_frame=args.pose_frame,
+                    max_skew=args.max_skew, log=_log)
 
 
 def cmd_model(args):
@@ -288,10 +296,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_render)
 
     s = sub.add_parser("import", parents=[common], help="make a workspace from another known-pose image set")
-    s.add_argument("kind", choices=["strecha"], help="strecha: Strecha et al. (fountain-P11, Herz-Jesus-P8)")
-    s.add_argument("source", help="the set's folder")
+    s.add_argument("kind", choices=["strecha", "rosbag", "spot"],
+                   help="strecha: Strecha et al. (fountain-P11, Herz-Jesus-P8); rosbag: a ROS 2 (sqlite3, MCAP) or "
+                        "ROS 1 bag from the Spot ROS 2 driver; spot: a folder of Spot SDK ImageResponse files")
+    s.add_argument("source", help="the set's folder, the bag (file or ROS 2 bag folder) or the ImageResponse folder")
     s.add_argument("workspace")
-    s.add_argument("--scale", type=float, default=1.0, help="image scale (1.0 keeps the originals)")
+    s.add_argument("--scale", type=float, default=1.0, help="strecha: image scale (1.0 keeps the originals)")
+    s.add_argument("--cameras", nargs="+", metavar="NAME",
+                   help="rosbag: image topics, spot: image source names, in the order c0 c1 c2 c3 c4 "
+                        "(default: the Spot body cameras left frontleft frontright right back)")
+    s.add_argument("--pose-frame", choices=["vision", "odom"], default="vision",
+                   help="rosbag, spot: the frame the body poses are given in (default vision)")
+    s.add_argument("--max-skew", type=float, default=0.05, metavar="S",
+                   help="rosbag, spot: images less than S seconds apart are one capture frame (default 0.05)")
     s.set_defaults(func=cmd_import)
 
     s = sub.add_parser("diff", parents=[common], help="what moved, what is new, what is gone between two surveys",
