@@ -326,12 +326,12 @@ def test_pipeline_gives_the_same_inventory(tiny_workspace, orig, tmp_path):
 
 
 def _assert_same_inventory(ia, ib):
-    ca = ia["containers"] if isinstance(ia, dict) else ia
-    cb = ib["containers"] if isinstance(ib, dict) else ib
-    assert len(ca) == len(cb)
-    key = lambda c: (str(c.get("code")), str(c.get("tag")))  # noqa: E731
+    """The same containers (tag, ISO code, size class), placed within 2 cm and 1 degree."""
+    ca, cb = ia["containers"], ib["containers"]
+    assert ia["count"] == ib["count"] == len(ca) == len(cb)
+    key = lambda c: (str(c.get("tag_id")), str(c.get("iso_code")), str(c.get("size_class")))  # noqa: E731
     for x, y in zip(sorted(ca, key=key), sorted(cb, key=key)):
         assert key(x) == key(y)
-        px = np.asarray(x.get("center", x.get("position")), float)
-        py = np.asarray(y.get("center", y.get("position")), float)
-        assert np.linalg.norm(px - py) < 0.02
+        assert np.linalg.norm(np.subtract(x["center"], y["center"])) < 0.02
+        d = (x["heading_deg"] - y["heading_deg"]) % 180
+        assert min(d, 180 - d) < 1.0
