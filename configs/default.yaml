@@ -1,40 +1,92 @@
-# vat defaults: the thesis parameters (see vat/config.py for what each means).
+# vat defaults: the thesis parameters (vat/config.py says where each value comes from).
+# Written by `python -m vat.config > configs/default.yaml`; a test keeps them equal.
 undistort:
+  # cv2.fisheye balance: 0 keeps only valid pixels (narrower view), 1 keeps the whole
+  # fisheye view.
   balance: 0.0
+  # Divisor of the new focal length (>1 widens the pinhole view).
   fov_scale: 1.0
 detect:
+  # ONNX detector; empty means the model shipped with vat.
   model: ''
+  # Detector input (letterboxed square), thesis: EfficientDet-D1 at 640x640.
   input_size: 640
+  # Thesis: detections with score >= 0.30 are kept.
   score_threshold: 0.3
+  # Non-maximum suppression: of two boxes overlapping by more than this IoU the lower-scored
+  # one is dropped (0.5: EfficientDet's and YOLO's default).
   nms_iou: 0.5
+  # For a model trained elsewhere (e.g. a YOLO export): the class index that means
+  # container; -1 reads it from the model's metadata or class names.
   container_class: -1
+  # Run the detector on the raw ``fisheye`` image (measured better, docs/detection.md) or
+  # the ``undistorted`` one (the thesis' way).
   image: fisheye
 track:
+  # ``sort`` (the paper's constant-velocity SORT) or ``ego`` (uses the known robot motion).
   tracker: ego
+  # Thesis IoU_min: a detection matches a track only above this IoU.
   iou_min: 0.3
+  # Thesis T_min: hits before a track is reported.
   min_hits: 3
+  # Thesis T_lost: frames without a match before a track is deleted (SORT's paper: 1).
   max_age: 3
 identify:
+  # AprilTag family (thesis: tag36h11).
   family: tag36h11
+  # Tag edge length in metres (the black square), thesis: 0.167 m.
   tag_size: 0.167
+  # Track boxes are enlarged by this fraction before searching them for tags.
   box_margin: 0.1
+  # Also read ISO 6346 codes (OCR, about a second per box; a track's largest boxes only).
   read_codes: true
+  # OCR skips track boxes too small to hold a legible code: ISO 6346 marks are at least 100
+  # mm high, 1/26 of a container's 2.59 m, so a box under 26 times this many pixels tall
+  # (156 px) holds no mark this tall; boxes cut by the image's top or bottom edge are always
+  # read. 0: read every box. (On the simulated thesis survey the smallest box a code was
+  # read from was 196 px tall.)
   min_code_char_px: 6.0
 reconstruct:
+  # Lowe's ratio test (thesis NNDR 0.80).
   ratio: 0.8
+  # Thesis: match across every three consecutive frames of a track.
   frame_window: 3
+  # Thesis: keep matches within 5 px of the epipolar line from the known poses.
   epipolar_px: 5.0
+  # Thesis minimum parallax 5 degrees (COLMAP's default is 1.5).
   min_tri_angle_deg: 5.0
+  # What bundle adjustment refines besides the points, comma-separated: ``points``
+  # (structure only), ``focal``, ``extra`` (intrinsics per camera), ``rig`` (the cameras'
+  # mounting, sensor_from_rig), ``positions`` or ``poses`` (the frames, under position
+  # priors from the survey); ``auto`` (default): ``focal,extra,rig,poses``, what measured
+  # best under odometry and calibration error, unless rig.yaml declares the poses exact
+  # (``pose_sigma_m: 0``, e.g. an imported Strecha set), then ``points``; see
+  # docs/reconstruction.md.
   ba_refine: auto
+  # Standard deviation (m, per axis) of the survey positions as priors when ``ba_refine``
+  # frees positions or poses (rig.yaml's ``pose_sigma_m`` replaces it where it is given).
   ba_prior_sigma_m: 0.05
 model:
+  # Model shape: ``cuboid`` (yaw-oriented, ISO size priors) or ``sphere`` (the thesis'
+  # RANSAC sphere).
   kind: cuboid
+  # Thesis: smallest sphere radius (m) a container model may have.
   sphere_r_min: 1.0
+  # Thesis: largest sphere radius (m).
   sphere_r_max: 1.8
+  # Thesis: RANSAC inliers a sphere needs.
   sphere_min_inliers: 20
+  # Thesis: merge spheres while P = V_intersection / min(V1, V2) > 0.20.
   merge_overlap: 0.2
+  # Points a cuboid needs (the thesis' minimum of 20 inliers for a sphere); smaller track
+  # clouds join the container whose footprint holds them.
   cuboid_min_points: 20
+  # Median distance (m) of the points to the fitted box's surface above which the fit is
+  # rejected as not a container.
   cuboid_max_residual: 0.15
 evaluate:
+  # A model belongs to a true container when its centre lies within this distance of the
+  # container's footprint.
   match_gate_m: 1.5
+  # LAGT: the true tag must lie inside the model, grown by this much.
   tag_tolerance_m: 0.5

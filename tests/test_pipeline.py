@@ -59,3 +59,62 @@ def test_changed_settings_rerun_the_stage(ws):
     cfg.model.kind = "sphere"
     report = pipeline.run(ws, cfg, log=lambda *a: None)
     assert report["model"] == "ran" and report["reconstruct"] == "cached"
+
+
+def _downstream(name):
+    """Stages that read ``name``'s artifacts, directly or through another stage."""
+    from vat.workspace import STAGES
+    out = {name}
+    for s in STAGES:
+        if set(s.reads) & out:
+            out.add(s.name)
+    return out
+
+
+def test_a_changed_setting_reruns_exactly_the_stages_downstream(tiny_workspace, tmp_path):
+    """The stale-cache bug: a stage's key holds its inputs' keys, so changing any stage's
+    setting re-runs that stage and everything after it, nothing before it; the result
+    equals a fresh run with the same settings."""
+    from vat.cli import main
+    ws = tmp_path / "ws"
+    ws.mkdir()
+    (ws / "survey").symlink_to(tiny_workspace / "survey")
+    settings = ["identify.read_codes=false"]
+    quiet = lambda *a: None  # noqa: E731
+    first = pipeline.run(ws, load_config(overrides=settings), log=quiet)
+    assert all(first[s] == "ran" for s in pipeline.PIPELINE)
+    for change in ("detect.score_threshold=0.35", "track.max_age=4", "identify.tag_size=0.17",
+                   "reconstruct.ratio=0.75", "model.cuboid_max_residual=0.2"):
+        settings.append(change)
+        report = pipeline.run(ws, load_config(overrides=settings), log=quiet)
+        rerun = _downstream(change.split(".")[0])
+        assert {s for s, r in report.items() if r == "ran"} == rerun, change
+        assert all(report[s] == "cached" for s in pipeline.PIPELINE if s not in rerun), change
+
+    # a stage run alone stamps the same way: vat run after it re-runs what it made stale
+    sets = sum((["--set", s] for s in settings), [])
+    assert main(["model", str(ws), "--kind", "sphere", *sets]) == 0
+    report = pipeline.run(ws, load_config(overrides=settings + ["model.kind=sphere"]), log=quiet)
+    assert report["model"] == "cached" and report["inventory"] == "ran"
+    assert json.loads((ws / "inventory.json").read_text())["model_kind"] == "sphere"
+    assert main(["model", str(ws), *sets]) == 0 and main(["inventory", str(ws), *sets]) == 0
+    report = pipeline.run(ws, load_config(overrides=settings), log=quiet)
+    assert all(r == "cached" for r in report.values())
+
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "survey").symlink_to(tiny_workspace / "survey")
+    pipeline.run(fresh, load_config(overrides=settings), log=quiet)
+    assert json.loads((fresh / "inventory.json").read_text()) == json.loads((ws / "inventory.json").read_text())
+
+
+def test_tracks_from_elsewhere_are_an_outside_input(ws):
+    """``vat model WS --tracks DIR`` records DIR in its stamp; ``vat run`` then re-makes the
+    model from the workspace's own tracks."""
+    from vat.cli import main
+    cfg = load_config(overrides=["identify.read_codes=false"])
+    pipeline.run(ws, cfg, log=lambda *a: None)
+    assert main(["model", str(ws), "--tracks", str(ws / "tracks"), "--set", "identify.read_codes=false"]) == 0
+    stamp = json.loads((ws / ".vat" / "model.done").read_text())
+    assert stamp["inputs"]["track"].startswith("external:")
+    assert pipeline.run(ws, cfg, log=lambda *a: None)["model"] == "ran"

@@ -8,8 +8,7 @@ from pathlib import Path
 
 from . import __version__
 from .errors import VatError
-
-REPO = Path(__file__).resolve().parent.parent
+from .workspace import Workspace
 
 DESCRIPTION = """\
 vat: shipping containers found, identified, counted and placed in 3D from a Spot CAM+
@@ -25,18 +24,32 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def _cfg(args):
+def _cfg(args, preset=None):
     from .config import load_config
-    return load_config(getattr(args, "config", None), getattr(args, "set", None))
+    return load_config(preset or getattr(args, "config", None), getattr(args, "set", None))
+
+
+def _run_stage(args, name: str, cfg=None, tracks_dir=None):
+    """One stage on a workspace, stamped as ``vat run`` stamps it (so a later ``vat run``
+    knows what it was made from); ``--tracks DIR`` is recorded as an outside input."""
+    from .pipeline import run_stage
+    cfg = cfg if cfg is not None else _cfg(args)
+    kwargs, external = {}, {}
+    if tracks_dir:
+        kwargs["tracks_dir"] = tracks_dir
+        external["track"] = f"external:{Path(tracks_dir).resolve()}"
+    return run_stage(args.workspace, name, cfg, log=_log, external_inputs=external, **kwargs)
 
 
 def cmd_simulate(args):
+    from .config import scene_path
     from .simulate import simulate
-    simulate(args.scene, args.workspace, overwrite=args.overwrite, workers=args.workers, log=_log)
+    simulate(scene_path(args.scene), args.workspace, overwrite=args.overwrite, workers=args.workers, log=_log)
 
 
 def cmd_check(args):
     from .survey import load_survey
+    _cfg(args)  # the settings are checked too: a misspelt --set fails here, not hours later
     s = load_survey(args.workspace)
     _log(f"check: {s.root}: OK, {len(s.frames)} frames, {s.n_images} images, cameras {', '.join(s.cameras)}; "
          f"{s.frames[-1].timestamp - s.frames[0].timestamp:.1f} s of survey")
@@ -58,24 +71,19 @@ def cmd_track(args):
         return
     if not args.workspace:
         raise VatError("track", "give a WORKSPACE, or --mot-det DET.txt --out TRACKS.txt")
-    from .track import import_tracks, track_workspace
+    from .track import import_tracks
     if args.import_dir:
         import_tracks(args.workspace, args.import_dir, fmt=args.format, log=_log)
         return
-    cfg = _cfg(args).track
-    if args.preset:
-        from .track import PRESETS
-        cfg = PRESETS[args.preset]
-    track_workspace(args.workspace, cfg, log=_log)
+    _run_stage(args, "track", _cfg(args, preset=args.preset))
 
 
 def cmd_undistort(args):
-    from .undistort import undistort_workspace
-    undistort_workspace(args.workspace, _cfg(args).undistort, log=_log)
+    _run_stage(args, "undistort")
 
 
 def cmd_detect(args):
-    from .detect import detect_images, detect_workspace
+    from .detect import detect_images
     cfg = _cfg(args)
     if args.images:
         if not args.out:
@@ -84,13 +92,14 @@ def cmd_detect(args):
         return
     if not args.workspace:
         raise VatError("detect", "give a WORKSPACE, or --images DIR --out results.json")
-    detect_workspace(args.workspace, cfg.detect, log=_log, undistort_cfg=cfg.undistort)
+    _run_stage(args, "detect", cfg)
 
 
 def cmd_identify(args):
-    from .identify import identify_workspace
-    identify_workspace(args.workspace, _cfg(args).identify, log=_log, tracks_dir=args.tracks,
-                       read_codes_too=False if args.no_codes else None)
+    cfg = _cfg(args)
+    if args.no_codes:
+        cfg.identify.read_codes = False
+    _run_stage(args, "identify", cfg, tracks_dir=args.tracks)
 
 
 def cmd_tags(args):
@@ -108,8 +117,7 @@ def cmd_read_codes(args):
 
 
 def cmd_reconstruct(args):
-    from .reconstruct import reconstruct
-    reconstruct(args.workspace, _cfg(args).reconstruct, tracks_dir=args.tracks, log=_log)
+    _run_stage(args, "reconstruct", tracks_dir=args.tracks)
 
 
 def cmd_import(args):
@@ -127,16 +135,14 @@ def cmd_import(args):
 
 
 def cmd_model(args):
-    from .model import model_workspace
-    cfg = _cfg(args).model
+    cfg = _cfg(args)
     if args.kind:
-        cfg.kind = args.kind
-    model_workspace(args.workspace, cfg, log=_log, tracks_dir=args.tracks)
+        cfg.model.kind = args.kind
+    _run_stage(args, "model", cfg, tracks_dir=args.tracks)
 
 
 def cmd_inventory(args):
-    from .inventory import write_inventory
-    write_inventory(args.workspace, log=_log)
+    _run_stage(args, "inventory")
 
 
 def cmd_view(args):
@@ -147,7 +153,7 @@ def cmd_view(args):
 def cmd_render(args):
     from .view import render, topdown
     ws = Path(args.workspace)
-    out = Path(args.out) if args.out else ws / "report" / "scene.png"
+    out = Path(args.out) if args.out else Workspace(ws).report / "scene.png"
     render(ws, out)
     top = out.with_name(out.stem + "_topdown.png")
     topdown(ws, top)
@@ -191,9 +197,10 @@ def cmd_demo(args):
     if (ws / "survey" / "frames.csv").is_file():
         _log(f"demo: reusing the simulated survey in {ws}")
     else:
-        simulate(REPO / "configs" / "scenes" / f"{args.scene}.yaml", ws, overwrite=True, log=_log)
+        from .config import scene_path
+        simulate(scene_path(args.scene), ws, overwrite=True, log=_log)
     run(ws, _cfg(args), log=_log)
-    if (ws / "inventory.json").is_file():
+    if Workspace(ws).inventory.is_file():
         from .evaluate import evaluate_workspace
         evaluate_workspace(ws, _cfg(args).evaluate, log=_log)
     else:
@@ -211,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", parents=[common], help="render a simulated survey with exact ground truth",
                        description="Render SCENE.yaml into WORKSPACE/survey (the survey format) and WORKSPACE/truth.")
-    s.add_argument("scene", help="scene YAML, e.g. configs/scenes/thesis_sunny.yaml")
+    s.add_argument("scene", help="scene YAML, or a bundled scene's name (thesis_sunny, thesis_overcast, "
+                                 "thesis_sunny_week2, yard_rows, tiny)")
     s.add_argument("workspace")
     s.add_argument("--overwrite", action="store_true", help="replace an existing survey")
     s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
@@ -330,7 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("demo", parents=[common], help="simulate the thesis' sunny survey once, then run and evaluate it")
-    s.add_argument("--workspace", default=str(REPO / "workspaces" / "demo"))
+    s.add_argument("--workspace", default="workspaces/demo", help="where the demo survey goes (default workspaces/demo)")
     s.add_argument("--scene", default="thesis_sunny", help="a scene name in configs/scenes/")
     s.set_defaults(func=cmd_demo)
     return p

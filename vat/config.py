@@ -30,6 +30,8 @@ class DetectConfig:
     score_threshold: float = 0.30
     """Thesis: detections with score >= 0.30 are kept."""
     nms_iou: float = 0.5
+    """Non-maximum suppression: of two boxes overlapping by more than this IoU the lower-scored
+    one is dropped (0.5: EfficientDet's and YOLO's default)."""
     container_class: int = -1
     """For a model trained elsewhere (e.g. a YOLO export): the class index that means
     container; -1 reads it from the model's metadata or class names."""
@@ -53,6 +55,7 @@ class TrackConfig:
 @dataclass
 class IdentifyConfig:
     family: str = "tag36h11"
+    """AprilTag family (thesis: tag36h11)."""
     tag_size: float = 0.167
     """Tag edge length in metres (the black square), thesis: 0.167 m."""
     box_margin: float = 0.10
@@ -93,10 +96,13 @@ class ReconstructConfig:
 @dataclass
 class ModelConfig:
     kind: str = "cuboid"
-    """``cuboid`` (yaw-oriented, ISO size priors) or ``sphere`` (the thesis' RANSAC sphere)."""
+    """Model shape: ``cuboid`` (yaw-oriented, ISO size priors) or ``sphere`` (the thesis' RANSAC sphere)."""
     sphere_r_min: float = 1.0
+    """Thesis: smallest sphere radius (m) a container model may have."""
     sphere_r_max: float = 1.8
+    """Thesis: largest sphere radius (m)."""
     sphere_min_inliers: int = 20
+    """Thesis: RANSAC inliers a sphere needs."""
     merge_overlap: float = 0.20
     """Thesis: merge spheres while P = V_intersection / min(V1, V2) > 0.20."""
     cuboid_min_points: int = 20
@@ -146,6 +152,57 @@ def _apply(section_obj, section_name: str, values: dict, where: str):
             raise VatError(where, f"setting '{section_name}.{key}' must be {typ.__name__}, got {val!r}") from None
 
 
+def configs_dir() -> Path:
+    """The presets and scenes: ``vat/configs`` in an installed wheel (package data), the
+    checkout's top-level ``configs/`` otherwise."""
+    here = Path(__file__).resolve().parent
+    for d in (here / "configs", here.parent / "configs"):
+        if (d / "default.yaml").is_file():
+            return d
+    raise VatError(here, "vat's configs/ folder is missing from this installation")
+
+
+def presets() -> list[str]:
+    """The preset names ``--config NAME`` accepts."""
+    return sorted(p.stem for p in configs_dir().glob("*.yaml"))
+
+
+def scene_path(name: str) -> Path:
+    """A bundled scene (``configs/scenes/NAME.yaml``) or a scene file's path."""
+    p = Path(name)
+    if p.is_file() or p.suffix in (".yaml", ".yml") or len(p.parts) > 1:
+        return p  # a path (the simulator names it if it is missing)
+    p = configs_dir() / "scenes" / f"{name}.yaml"
+    if not p.is_file():
+        known = ", ".join(sorted(q.stem for q in (configs_dir() / "scenes").glob("*.yaml")))
+        raise VatError(name, f"scene not found (give a scene YAML or a bundled name: {known})")
+    return p
+
+
+def default_yaml() -> str:
+    """``configs/default.yaml``'s text: every setting's default under its docstring as a
+    comment (a test keeps the file equal to this)."""
+    import ast
+    import inspect
+    import textwrap
+    lines = ["# vat defaults: the thesis parameters (vat/config.py says where each value comes from).",
+             "# Written by `python -m vat.config > configs/default.yaml`; a test keeps them equal."]
+    for sec in dataclasses.fields(Config):
+        cls = sec.default_factory
+        docs = {}
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+        body = tree.body[0].body
+        for a, b in zip(body, body[1:]):
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                docs[a.target.id] = " ".join(str(b.value.value).split())
+        lines.append(f"{sec.name}:")
+        for f in dataclasses.fields(cls):
+            val = yaml.safe_dump({f.name: getattr(cls(), f.name)}, default_flow_style=True, width=1000).strip()[1:-1]
+            lines += textwrap.wrap(docs.get(f.name, ""), 92, initial_indent="  # ", subsequent_indent="  # ")
+            lines.append(f"  {val}")
+    return "\n".join(lines) + "\n"
+
+
 def load_config(preset: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Defaults, then a preset (a name in ``configs/`` or a YAML path), then ``key=value``
     overrides such as ``track.tracker=sort``."""
@@ -153,20 +210,27 @@ def load_config(preset: str | Path | None = None, overrides: list[str] | None = 
     if preset:
         p = Path(preset)
         if not p.is_file():
-            p = Path(__file__).resolve().parent.parent / "configs" / f"{preset}.yaml"
+            p = configs_dir() / f"{preset}.yaml"
         if not p.is_file():
-            raise VatError(preset, "config preset not found (give a YAML path or a name in configs/)")
+            raise VatError(preset, f"config preset not found (give a YAML path or one of: {', '.join(presets())})")
         doc = read_yaml(p, "config preset") or {}
+        if not isinstance(doc, dict):
+            raise VatError(p, f"a config preset is a mapping of sections (e.g. track: {{tracker: sort}}), "
+                              f"not a {type(doc).__name__}")
         for sec, vals in doc.items():
-            if not hasattr(cfg, sec):
-                raise VatError(p, f"unknown config section '{sec}'")
+            if sec not in {f.name for f in dataclasses.fields(Config)}:
+                raise VatError(p, f"unknown config section '{sec}' (known: {', '.join(f.name for f in dataclasses.fields(Config))})")
             _apply(getattr(cfg, sec), sec, vals, str(p))
     for item in overrides or []:
         if "=" not in item or "." not in item.split("=", 1)[0]:
             raise VatError("--set", f"expected section.key=value, got {item!r}")
         key, val = item.split("=", 1)
         sec, name = key.split(".", 1)
-        if not hasattr(cfg, sec):
+        if sec not in {f.name for f in dataclasses.fields(Config)}:
             raise VatError("--set", f"unknown config section '{sec}'")
         _apply(getattr(cfg, sec), sec, {name: yaml.safe_load(val)}, "--set")
     return cfg
+
+
+if __name__ == "__main__":
+    print(default_yaml(), end="")

@@ -1,41 +1,23 @@
 """``vat run``: the stages in order over one workspace, each a function from the previous
-stage's artifact on disk to its own.  A finished stage leaves a stamp in
-``WORKSPACE/.vat/`` holding the configuration it ran with; a re-run skips stages whose
-stamp matches, so an interrupted run resumes from the last finished stage."""
+stage's artifact on disk to its own.
+
+A finished stage leaves a stamp in ``WORKSPACE/.vat/`` (:mod:`vat.workspace`): its
+configuration, its code version and its inputs' keys.  A re-run skips a stage whose stamp
+matches and re-runs, saying why, every stage whose settings, code or inputs changed, so an
+interrupted run resumes from the last finished stage and a changed setting never reuses
+an output made without it.  A stage run on its own (``vat model WS``) goes through
+:func:`run_stage` and stamps the same way."""
 from __future__ import annotations
 
-import hashlib
 import importlib
 import importlib.util
-import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 from .config import Config
-from .errors import VatError
-from .io import write_text
 from .survey import load_survey
-
-
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    entry: str  # "module:function", called as function(workspace, cfg, log=...)
-    needs: tuple  # artifacts (relative to the workspace) that must exist first
-    makes: tuple  # artifacts it writes
-    config_section: str | None  # the Config section passed to the stage (None: none)
-
-
-STAGES = (
-    Stage("undistort", "vat.undistort:undistort_workspace", ("survey",), ("undistorted",), "undistort"),
-    Stage("detect", "vat.detect:detect_workspace", ("survey",), ("detections",), "detect"),
-    Stage("track", "vat.track:track_workspace", ("detections",), ("tracks",), "track"),
-    Stage("identify", "vat.identify:identify_workspace", ("tracks",), ("tags.json",), "identify"),
-    Stage("reconstruct", "vat.reconstruct:reconstruct", ("tracks",), ("sparse", "clouds"), "reconstruct"),
-    Stage("model", "vat.model:model_workspace", ("clouds",), ("models.json",), "model"),
-    Stage("inventory", "vat.inventory:inventory_workspace", ("models.json",), ("inventory.json",), None),
-)
+from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, read_stamp,  # noqa: F401
+                        stage_stamp, why_stale, workspace, write_stamp)
 
 
 def stage_function(stage: Stage):
@@ -46,59 +28,70 @@ def stage_function(stage: Stage):
     return getattr(importlib.import_module(mod), func, None)
 
 
-def _stamp_key(stage: Stage, cfg: Config) -> str:
-    section = cfg.to_dict()[stage.config_section] if stage.config_section else {}
-    return hashlib.sha256(json.dumps(section, sort_keys=True).encode()).hexdigest()[:16]
+def _call(stage: Stage, fn, ws, cfg: Config, log, **kwargs):
+    if stage.name == "detect":
+        kwargs.setdefault("undistort_cfg", cfg.undistort)
+    if stage.config_section:
+        return fn(ws, getattr(cfg, stage.config_section), log=log, **kwargs)
+    return fn(ws, log=log, **kwargs)
 
 
-def run(workspace, cfg: Config | None = None, log=print) -> dict:
-    """Run every available stage in order; returns {stage: 'ran' | 'cached' | reason}."""
-    workspace = Path(workspace)
+def run_stage(workspace_dir, name: str, cfg: Config | None = None, log=print, external_inputs: dict | None = None,
+              fn=None, **kwargs):
+    """Run one stage and stamp it.  ``external_inputs``: inputs that did not come from this
+    workspace's stages (e.g. ``--tracks truth/mot``), recorded in the stamp so a later
+    ``vat run`` sees that they differ from the workspace's own and re-runs the stage.
+    ``fn`` replaces the stage's function (the same artifact made another way)."""
+    ws = workspace(workspace_dir)
     cfg = cfg or Config()
-    survey = load_survey(workspace)
-    log(f"run: survey {workspace / 'survey'}: {len(survey.frames)} frames, {survey.n_images} images, "
+    stage = STAGE_BY_NAME[name]
+    stamp = stage_stamp(ws, stage, cfg, external=external_inputs)
+    clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
+    out = _call(stage, fn or stage_function(stage), ws.root, cfg, log, **kwargs)
+    write_stamp(ws, stamp)
+    return out
+
+
+def run(workspace_dir, cfg: Config | None = None, log=print) -> dict:
+    """Run every available stage in order; returns {stage: 'ran' | 'cached' | reason}."""
+    ws = workspace(workspace_dir)
+    cfg = cfg or Config()
+    survey = load_survey(ws.root)
+    log(f"run: survey {ws.survey}: {len(survey.frames)} frames, {survey.n_images} images, "
         f"cameras {', '.join(survey.cameras)}")
-    stamps = workspace / ".vat"
     report = {}
-    imported = workspace / "tracks" / "import.json"
-    for stage in STAGES:
-        if imported.is_file() and stage.name in ("undistort", "detect", "track"):
-            report[stage.name] = "skipped: the tracks were imported (tracks/import.json)"
+    imported = ws.track_import.is_file()
+    for name in PIPELINE:
+        stage = STAGE_BY_NAME[name]
+        if imported and name in IMPORTED_STAGES:
+            report[name] = f"skipped: the tracks were imported ({ws.track_import.relative_to(ws.root)})"
             continue
         fn = stage_function(stage)
         if fn is None:
-            report[stage.name] = "not available in this version"
+            report[name] = "not available in this version"
             continue
-        missing = [n for n in stage.needs if not (workspace / n).exists()]
+        missing = [n for n in stage.needs if not (ws / n).exists()]
         if missing:
-            report[stage.name] = f"skipped: needs {', '.join(missing)}"
+            report[name] = f"skipped: needs {', '.join(missing)}"
             continue
-        key = _stamp_key(stage, cfg)
-        stamp = stamps / f"{stage.name}.done"
-        if stamp.is_file() and stamp.read_text().strip() == key and all((workspace / m).exists() for m in stage.makes):
-            report[stage.name] = "cached"
-            log(f"run: {stage.name}: already done, skipped")
+        stamp = stage_stamp(ws, stage, cfg)
+        why = why_stale(read_stamp(ws, name), stamp)
+        if why is None and not all((ws / m).exists() for m in stage.makes):
+            why = "an output is missing"
+        if why is None:
+            report[name] = "cached"
+            log(f"run: {name}: already done, skipped")
             continue
-        log(f"run: {stage.name} ...")
-        stamp.unlink(missing_ok=True)  # a stage killed from here on leaves no stamp behind
+        log(f"run: {name} ({why}) ...")
+        clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
         t0 = time.time()
-        if stage.config_section:
-            fn(workspace, getattr(cfg, stage.config_section), log=log)
-        else:
-            fn(workspace, log=log)
-        write_text(stamp, key + "\n")
-        report[stage.name] = "ran"
-        log(f"run: {stage.name} done in {time.time() - t0:.1f} s")
+        _call(stage, fn, ws.root, cfg, log)
+        write_stamp(ws, stamp)
+        report[name] = "ran"
+        log(f"run: {name} done in {time.time() - t0:.1f} s")
     ran = [s for s, r in report.items() if r in ("ran", "cached")]
     log("run: stages run: " + (", ".join(ran) if ran else "none beyond checking the survey"))
     for s, r in report.items():
         if r not in ("ran", "cached"):
             log(f"run: {s}: {r}")
     return report
-
-
-def require(workspace, artifact: str, hint: str):
-    p = Path(workspace) / artifact
-    if not p.exists():
-        raise VatError(p, f"not found ({hint})")
-    return p

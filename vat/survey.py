@@ -81,12 +81,6 @@ class Survey:
         """COLMAP's cam_from_world (4x4) of camera ``cam`` at ``frame``."""
         return invert_T(frame.T_vision_body @ self.cameras[cam].T_body_camera)
 
-    def frame_by_index(self, index: int) -> Frame:
-        for f in self.frames:
-            if f.index == index:
-                return f
-        raise KeyError(index)
-
     @property
     def n_images(self) -> int:
         return sum(len(f.images) for f in self.frames)
@@ -305,13 +299,12 @@ def load_survey(workspace, check_images: bool = True) -> Survey:
 def read_image(survey: Survey, frame: Frame, cam: str, flags=None) -> np.ndarray:
     """Read one survey image (BGR uint8), with a clear error for an unreadable file."""
     import cv2
+
+    from .images import read_image as read_image_file
     p = survey.image_path(frame, cam)
     if p is None:
         raise VatError(f"frame {frame.index}", f"camera {cam} has no image")
-    img = cv2.imread(str(p), cv2.IMREAD_COLOR if flags is None else flags)
-    if img is None:
-        raise VatError(p, f"cannot be read as an image (frame {frame.index}, camera {cam})")
-    return img
+    return read_image_file(p, cv2.IMREAD_COLOR if flags is None else flags, where=f"frame {frame.index}, camera {cam}")
 
 
 def image_id(frame_index: int, cam: str) -> int:

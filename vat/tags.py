@@ -33,13 +33,13 @@ import cv2
 import numpy as np
 
 from .errors import VatError
+from .images import list_images, read_image  # noqa: F401  (vat.codes reads folders through these too)
 from .io import write_json
 
 BACKENDS = ("auto", "apriltag", "aruco")
 AUTO_BACKEND = "apriltag"
 """What ``backend="auto"`` means (measured, see docs/identification.md)."""
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 # Families each backend reads.  cv2.aruco only has the classic AprilTag families.
 _APRILTAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
@@ -309,26 +309,6 @@ def tag_pose(corners, K, dist, tag_size: float, fisheye: bool = False) -> tuple[
 
 
 # ----------------------------------------------------------------------------- folders
-
-
-def list_images(images_dir) -> list[Path]:
-    """The jpg/jpeg/png files directly in a folder, sorted by name; VatError when the
-    folder is missing or holds none."""
-    d = Path(images_dir)
-    if not d.is_dir():
-        raise VatError(d, "image folder not found")
-    files = sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise VatError(d, f"no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-    return files
-
-
-def read_image(path, flags=cv2.IMREAD_COLOR) -> np.ndarray:
-    """cv2.imread, with VatError naming the file when it cannot be decoded."""
-    img = cv2.imread(str(path), flags)
-    if img is None or img.size == 0:
-        raise VatError(path, "cannot read this image (missing, truncated or not an image)")
-    return img
 
 
 def _tag_json(t: dict) -> dict:

@@ -45,8 +45,8 @@ from .errors import VatError
 from .geometry import FisheyeCamera, PinholeCamera
 from .io import atomic_dir, write_text
 from .survey import load_survey, read_image
+from .workspace import workspace as _workspace
 
-UNDISTORTED_DIR = "undistorted"
 JPEG_QUALITY = 95
 
 
@@ -83,9 +83,6 @@ class Undistorter:
 
     def to_undistorted(self, uv) -> np.ndarray:
         return fisheye_to_undistorted_points(uv, self.camera, self.K_new)
-
-    def to_fisheye(self, uv) -> np.ndarray:
-        return undistorted_to_fisheye_points(uv, self.camera, self.K_new)
 
     def boxes_to_undistorted(self, boxes_xyxy, clip: bool = True) -> np.ndarray:
         return fisheye_to_undistorted_boxes(boxes_xyxy, self.camera, self.K_new,
@@ -257,7 +254,7 @@ def write_cameras_yaml(path, undistorters: dict[str, Undistorter], cfg: Undistor
 
 def load_undistorted_cameras(workspace) -> dict[str, PinholeCamera]:
     """``WORKSPACE/undistorted/cameras.yaml`` as pinhole cameras by name."""
-    path = Path(workspace) / UNDISTORTED_DIR / "cameras.yaml"
+    path = _workspace(workspace).undistorted / "cameras.yaml"
     if not path.is_file():
         raise VatError(path, "not found (run `vat undistort WORKSPACE` first)")
     try:
@@ -280,7 +277,7 @@ def undistort_workspace(workspace, cfg: UndistortConfig | None = None, log=print
     t_remap = 0.0
     done = 0
     seen: dict[tuple, str] = {}
-    with atomic_dir(workspace / UNDISTORTED_DIR) as tmp:
+    with atomic_dir(_workspace(workspace).undistorted) as tmp:
         for name in survey.cameras:
             (tmp / name).mkdir()
         for frame in survey.frames:
@@ -304,6 +301,6 @@ def undistort_workspace(workspace, cfg: UndistortConfig | None = None, log=print
                     log(f"undistort: {done}/{total} images, {time.time() - t0:.0f} s")
         write_cameras_yaml(tmp / "cameras.yaml", unds, cfg)
     dt = time.time() - t0
-    log(f"undistort: wrote {workspace / UNDISTORTED_DIR} ({done} images, balance {cfg.balance}, "
+    log(f"undistort: wrote {_workspace(workspace).undistorted} ({done} images, balance {cfg.balance}, "
         f"fov_scale {cfg.fov_scale}) in {dt:.1f} s, remap {1000 * t_remap / max(done, 1):.1f} ms per image")
     return {"images": done, "seconds": dt, "remap_ms": 1000 * t_remap / max(done, 1)}
