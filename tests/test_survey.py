@@ -171,3 +171,73 @@ def test_cli_prints_one_line_and_no_traceback(ws):
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("vat: error: ") and "000002.jpg" in lines[0]
+
+
+def _first_image(ws):
+    rows = list(csv.reader(open(ws / "survey" / "frames.csv")))
+    return rows, rows[0].index("c2")
+
+
+def test_spreadsheet_byte_order_mark_is_accepted(ws):
+    p = ws / "survey" / "frames.csv"
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    assert len(load_survey(ws).frames) == 6
+
+
+def test_frames_not_utf8(ws):
+    p = ws / "survey" / "frames.csv"
+    p.write_bytes(p.read_bytes().replace(b"images/c0/000000", b"images/c0/\xff\xfe0000"))
+    expect_error(ws, "frames.csv", "not UTF-8")
+
+
+@pytest.mark.parametrize("cell", ["../../outside.jpg", "/etc/hostname"])
+def test_image_paths_must_stay_in_the_survey(ws, cell):
+    edit_frames(ws, lambda rows: rows[1].__setitem__(rows[0].index("c2"), cell))
+    expect_error(ws, "line 2", "field 'c2'", "leaves the survey folder")
+    edit_rig(ws, lambda doc: doc.__setitem__("allow_outside_images", True))
+    expect_error(ws, "field 'c2'", "not found" if cell.startswith("..") else "")
+
+
+def test_image_link_out_of_the_survey(ws, tmp_path):
+    rows, c = _first_image(ws)
+    img = ws / "survey" / rows[1][c]
+    outside = tmp_path / "elsewhere.jpg"
+    shutil.move(img, outside)
+    img.symlink_to(outside)
+    expect_error(ws, "field 'c2'", "outside the survey folder")
+    edit_rig(ws, lambda doc: doc.__setitem__("allow_outside_images", True))
+    assert load_survey(ws).n_images == 30
+
+
+def test_image_that_is_a_folder(ws):
+    rows, c = _first_image(ws)
+    img = ws / "survey" / rows[1][c]
+    img.unlink()
+    img.mkdir()
+    expect_error(ws, "field 'c2'", "is a folder")
+
+
+def test_decompression_bomb_header_is_refused_without_decoding(ws):
+    rows, c = _first_image(ws)
+    img = ws / "survey" / rows[1][c]
+    # a PNG whose header claims 30000 x 30000 pixels (a few dozen bytes on disk)
+    import struct
+    import zlib
+    ihdr = struct.pack(">IIBBBBB", 30000, 30000, 8, 0, 0, 0, 0)
+    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))  # noqa: E731
+    img.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IEND", b""))
+    expect_error(ws, "field 'c2'", "30000x30000", "the rig says")
+
+
+def test_truncated_jpeg_is_found_by_a_full_check(ws):
+    from vat.cli import main
+    from vat.survey import decode_all
+    rows, c = _first_image(ws)
+    img = ws / "survey" / rows[1][c]
+    data = img.read_bytes()
+    img.write_bytes(data[: len(data) // 2])
+    assert load_survey(ws).n_images == 30  # the header is intact: the quick check passes
+    with pytest.raises(VatError, match="truncated JPEG") as e:
+        decode_all(load_survey(ws), log=lambda *a: None)
+    assert "frame 0, camera c2" in str(e.value)
+    assert main(["check", str(ws), "--full"]) == 2

@@ -32,7 +32,10 @@ def lengthen(src: Path, dst: Path, times: int) -> None:
     with its own image names (symlinks ``r<k>_<name>`` to the same files: stages refuse a
     survey that names one image twice)."""
     (dst / "survey").mkdir(parents=True)
-    shutil.copy(src / "survey" / "rig.yaml", dst / "survey" / "rig.yaml")
+    import yaml
+    rig = yaml.safe_load((src / "survey" / "rig.yaml").read_text())
+    rig["allow_outside_images"] = True  # the repetitions are links to the source survey's images
+    (dst / "survey" / "rig.yaml").write_text(yaml.safe_dump(rig, sort_keys=False))
     rows = list(csv.reader(open(src / "survey" / "frames.csv")))
     header, body = rows[0], rows[1:]
     t_col, f_col = header.index("timestamp"), header.index("frame")

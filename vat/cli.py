@@ -51,6 +51,9 @@ def cmd_check(args):
     from .survey import load_survey
     _cfg(args)  # the settings are checked too: a misspelt --set fails here, not hours later
     s = load_survey(args.workspace)
+    if args.full:
+        from .survey import decode_all
+        decode_all(s, log=_log)
     _log(f"check: {s.root}: OK, {len(s.frames)} frames, {s.n_images} images, cameras {', '.join(s.cameras)}; "
          f"{s.frames[-1].timestamp - s.frames[0].timestamp:.1f} s of survey")
 
@@ -225,8 +228,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     s.set_defaults(func=cmd_simulate)
 
-    s = sub.add_parser("check", parents=[common], help="validate a workspace's survey (rig, frames, images)")
+    s = sub.add_parser("check", parents=[common], help="validate a workspace's survey (rig, frames, images)",
+                       description="Validate the survey (rig, frames, image headers) and the settings; "
+                                   "--full also decodes every image (finds truncated or corrupt files).")
     s.add_argument("workspace")
+    s.add_argument("--full", action="store_true", help="decode every image, not just its header")
     s.set_defaults(func=cmd_check)
 
     s = sub.add_parser("run", parents=[common], help="run all available stages in order, resuming finished work")

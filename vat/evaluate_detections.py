@@ -27,6 +27,7 @@ from .config import DetectConfig, UndistortConfig
 from .errors import VatError
 from .io import read_json
 from .survey import CAMERA_NAMES
+from .workspace import Workspace
 
 METRICS = ("AP", "AP50", "AP75", "APs", "APm", "APl", "AR1", "AR10", "AR", "ARs", "ARm", "ARl")
 
@@ -74,10 +75,12 @@ def coco_scores(truth: dict, dets: list, img_ids=None) -> dict:
     return {k: (None if v < 0 else round(float(v), 4)) for k, v in zip(METRICS, ev.stats)}
 
 
-def load_detections(workspace) -> list[dict]:
-    """All ``WORKSPACE/detections/cN.json`` results in one list."""
-    d = Path(workspace) / "detections"
-    files = [d / f"{c}.json" for c in CAMERA_NAMES if (d / f"{c}.json").is_file()]
+def read_coco_results(workspace) -> list[dict]:
+    """All ``WORKSPACE/detections/cN.json`` COCO results in one list (as they are on disk;
+    the tracker's per-frame boxes are :func:`vat.track.load_detections`)."""
+    ws = Workspace(workspace)
+    d = ws.detections
+    files = [ws.detections_file(c) for c in CAMERA_NAMES if ws.detections_file(c).is_file()]
     if not files:
         raise VatError(d, "no detections (run `vat detect WORKSPACE` first)")
     out = []
@@ -128,7 +131,7 @@ def evaluate_detections(workspace, coords: str = "fisheye", undistort_cfg: Undis
     truth = read_json(workspace / "truth" / "boxes.json", "truth boxes, COCO")
     if not isinstance(truth, dict) or "images" not in truth or "annotations" not in truth:
         raise VatError(workspace / "truth" / "boxes.json", "not a COCO file (needs images and annotations)")
-    dets = load_detections(workspace)
+    dets = read_coco_results(workspace)
     if coords == "undistorted":
         truth, dets = _to_undistorted(workspace, truth, dets, undistort_cfg)
     elif coords != "fisheye":
@@ -177,11 +180,17 @@ def photo_truth(photos_dir, names=None) -> dict:
     return {"info": {}, "images": images, "annotations": anns, "categories": [{"id": 1, "name": "container"}]}
 
 
-def held_out_photos(photos_dir) -> list[str]:
-    """The fixed held-out split of the training photos (tools/train_detector.py): sorted by
-    file name, every 5th (index 4, 9, 14, ...)."""
+def photo_split(photos_dir) -> tuple[list[str], list[str]]:
+    """The one fixed split of the labelled photos (``NAME.jpg`` with ``NAME__labels.json``):
+    (trained on, held out).  Sorted by file name, every 5th (index 4, 9, 14, ...) is held out
+    and never trained on; the detector trainer reads its photos through this function."""
     names = sorted(p.name for p in Path(photos_dir).glob("*.jpg") if (p.parent / f"{p.stem}__labels.json").is_file())
-    return [n for i, n in enumerate(names) if i % 5 == 4]
+    return [n for i, n in enumerate(names) if i % 5 != 4], [n for i, n in enumerate(names) if i % 5 == 4]
+
+
+def held_out_photos(photos_dir) -> list[str]:
+    """The held-out part of :func:`photo_split`."""
+    return photo_split(photos_dir)[1]
 
 
 def evaluate_photos(photos_dir, detections=None, cfg: DetectConfig | None = None, names=None, log=None) -> dict:

@@ -108,7 +108,9 @@ def import_strecha(scene_dir, workspace, scale: float = 1.0, log=print) -> dict:
                     shutil.copyfile(src, dst)
             frames.append(Frame(i, float(i), make_T(R, t), {"c0": rel}))
         # the poses are the set's ground truth (laser scan): exact, bundle adjustment keeps them
-        write_rig(tmp / "rig.yaml", {"c0": RigCamera("c0", cam, np.eye(4))}, pose_sigma_m=0.0)
+        # the full-size images are links to the set's own files: the rig says so
+        write_rig(tmp / "rig.yaml", {"c0": RigCamera("c0", cam, np.eye(4))}, pose_sigma_m=0.0,
+                  allow_outside_images=scale >= 1)
         write_frames(tmp / "frames.csv", frames, camera_names=("c0",))
     rows = [[i + 1, 1, 0, 0, cam.width, cam.height, 1, -1, -1, -1] for i in range(len(frames))]
     write_mot(ws / "tracks" / "c0.txt", rows)

@@ -12,6 +12,8 @@
                                   # per axis).  0 = exact (surveyed ground truth, e.g. the
                                   # Strecha sets): bundle adjustment then keeps poses, rig
                                   # and intrinsics.  Absent = robot odometry (Spot)
+    allow_outside_images: false   # optional: true lets frames.csv name images outside
+                                  # survey/ (absolute paths, .., links); refused otherwise
     cameras:
       - name: c0                  # c0..c4
         model: OPENCV_FISHEYE         # or PINHOLE (params fx fy cx cy: undistorted images)
@@ -94,8 +96,11 @@ def _T_to_yaml(T):
     return {"rotation": [round(float(v), 12) for v in q], "translation": [round(float(v), 9) for v in t]}
 
 
-def write_rig(path, cameras: dict[str, RigCamera], pose_sigma_m: float | None = None) -> None:
+def write_rig(path, cameras: dict[str, RigCamera], pose_sigma_m: float | None = None,
+              allow_outside_images: bool = False) -> None:
     doc = {} if pose_sigma_m is None else {"pose_sigma_m": float(pose_sigma_m)}
+    if allow_outside_images:
+        doc["allow_outside_images"] = True
     doc["cameras"] = [
         {"name": rc.name, "model": camera_model_name(rc.camera), "width": rc.camera.width, "height": rc.camera.height,
          "params": [float(p) for p in rc.camera.params], "T_body_camera": _T_to_yaml(rc.T_body_camera)}
@@ -201,20 +206,49 @@ def _pose_sigma(path: Path, doc) -> float | None:
 
 
 def _image_size(path: Path):
-    from PIL import Image, UnidentifiedImageError
+    """(width, height) from the image's header; a decompression bomb's claimed size then
+    fails the comparison with the rig's, and nothing is decoded."""
+    from .images import header_size
+    return header_size(path)
+
+
+def _inside(path: Path, root: Path) -> bool:
     try:
-        with Image.open(path) as im:
-            return im.size
-    except (UnidentifiedImageError, OSError):
-        return None
+        path.resolve().relative_to(root)
+        return True
+    except ValueError:
+        return False
 
 
-def load_frames(path, cameras: dict[str, RigCamera], survey_root: Path, check_images: bool = True) -> list[Frame]:
+def resolve_image(survey_root: Path, rel: str, where: str, allow_outside: bool = False) -> Path:
+    """The file an image cell names, relative to ``survey/``.  Unless the rig allows it
+    (``allow_outside_images: true``), a path that leaves the survey folder (``..``, an
+    absolute path, or a symlink to elsewhere) is refused: vat reads only the survey."""
+    p = survey_root / rel
+    if not allow_outside:
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            raise VatError(where, f"image path {rel!r} leaves the survey folder (paths are relative to survey/; "
+                                  "rig.yaml's allow_outside_images: true permits images kept elsewhere)")
+        if not _inside(p, survey_root.resolve()):
+            raise VatError(where, f"image {rel!r} is a link to {p.resolve()}, outside the survey folder "
+                                  "(rig.yaml's allow_outside_images: true permits it)")
+    return p
+
+
+def load_frames(path, cameras: dict[str, RigCamera], survey_root: Path, check_images: bool = True,
+                allow_outside: bool = False) -> list[Frame]:
     path = Path(path)
+    if path.is_dir():
+        raise VatError(path, "is a folder, expected the frames CSV file")
     if not path.is_file():
         raise VatError(path, "frames file not found")
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's byte-order mark
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError as e:
+        raise VatError(path, f"not UTF-8 text (byte {e.start}): save it as UTF-8 CSV") from None
+    except csv.Error as e:
+        raise VatError(path, f"not a readable CSV file ({e})") from None
     if not rows:
         raise VatError(path, "empty survey: no header and no frames")
     header = [h.strip() for h in rows[0]]
@@ -264,8 +298,10 @@ def load_frames(path, cameras: dict[str, RigCamera], survey_root: Path, check_im
             rel = row[col[c]].strip()
             if not rel:
                 continue
+            p = resolve_image(survey_root, rel, f"{where}: field '{c}'", allow_outside)
             if check_images:
-                p = survey_root / rel
+                if p.is_dir():
+                    raise VatError(f"{where}: field '{c}'", f"image {p} is a folder, not an image file")
                 if not p.is_file():
                     raise VatError(f"{where}: field '{c}'", f"image {p} not found")
                 size = _image_size(p)
@@ -292,7 +328,10 @@ def load_survey(workspace, check_images: bool = True) -> Survey:
     rig_path = root / "rig.yaml"
     doc = read_yaml(rig_path, "rig file")
     cameras = _rig_cameras(rig_path, doc)
-    frames = load_frames(root / "frames.csv", cameras, root, check_images=check_images)
+    outside = doc.get("allow_outside_images", False)
+    if not isinstance(outside, bool):
+        raise VatError(f"{rig_path}: field 'allow_outside_images'", f"must be true or false, got {outside!r}")
+    frames = load_frames(root / "frames.csv", cameras, root, check_images=check_images, allow_outside=outside)
     return Survey(root, cameras, frames, pose_sigma_m=_pose_sigma(rig_path, doc))
 
 
@@ -305,6 +344,21 @@ def read_image(survey: Survey, frame: Frame, cam: str, flags=None) -> np.ndarray
     if p is None:
         raise VatError(f"frame {frame.index}", f"camera {cam} has no image")
     return read_image_file(p, cv2.IMREAD_COLOR if flags is None else flags, where=f"frame {frame.index}, camera {cam}")
+
+
+def decode_all(survey: Survey, log=print) -> int:
+    """Decode every image of the survey (``vat check --full``): a truncated or corrupt file
+    is a VatError naming its frame and camera.  Returns the number of images decoded."""
+    import time
+    total, done, t0 = survey.n_images, 0, time.time()
+    for frame in survey.frames:
+        for cam in sorted(frame.images):
+            read_image(survey, frame, cam)
+            done += 1
+            if done == total or done % max(1, total // 10) == 0:
+                el = time.time() - t0
+                log(f"check: decoded {done}/{total} images, {el:.0f} s elapsed, about {el / done * (total - done):.0f} s left")
+    return done
 
 
 def image_id(frame_index: int, cam: str) -> int:
