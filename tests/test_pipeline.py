@@ -118,3 +118,41 @@ def test_tracks_from_elsewhere_are_an_outside_input(ws):
     stamp = json.loads((ws / ".vat" / "model.done").read_text())
     assert stamp["inputs"]["track"].startswith("external:")
     assert pipeline.run(ws, cfg, log=lambda *a: None)["model"] == "ran"
+
+
+def test_a_second_vat_on_a_busy_workspace_exits_and_a_dead_holder_is_taken_over(ws):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    holder = subprocess.Popen([sys.executable, "-c",
+                               "import sys, time; from vat.workspace import locked\n"
+                               "with locked(sys.argv[1]):\n    print('held', flush=True); time.sleep(60)", str(ws)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        r = subprocess.run([sys.executable, "-m", "vat.cli", "inventory", str(ws)], capture_output=True, text=True)
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert r.stderr.strip() == f"vat: error: {ws}: workspace busy (pid {holder.pid} is running vat on it); " \
+                                   "wait for it to finish"
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    t0 = time.time()
+    from vat.workspace import locked
+    with locked(ws):  # the kernel let go of the dead process's lock
+        pass
+    assert time.time() - t0 < 5
+
+
+def test_a_killed_stage_leaves_no_temporary_behind(ws):
+    from vat.workspace import locked
+    (ws / ".tracks.x1y2.tmp").mkdir()
+    (ws / ".inventory.json.abc.tmp.json").write_text("{")
+    (ws / "tracks" / ".c0.txt.q.tmp.txt").write_text("1,")
+    (ws / ".clouds.old").mkdir()
+    with locked(ws):
+        pass
+    assert not list(ws.glob(".*.tmp*")) and not (ws / ".clouds.old").exists()
+    assert not list((ws / "tracks").glob(".*")) and (ws / "tracks" / "c0.txt").exists()

@@ -76,7 +76,9 @@ def cmd_track(args):
         raise VatError("track", "give a WORKSPACE, or --mot-det DET.txt --out TRACKS.txt")
     from .track import import_tracks
     if args.import_dir:
-        import_tracks(args.workspace, args.import_dir, fmt=args.format, log=_log)
+        from .workspace import locked
+        with locked(args.workspace):
+            import_tracks(args.workspace, args.import_dir, fmt=args.format, log=_log)
         return
     _run_stage(args, "track", _cfg(args, preset=args.preset))
 
@@ -350,6 +352,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def os_error_line(e: OSError) -> str:
+    """One line for a file-system error: the path, what went wrong, what to do."""
+    import errno
+    path = e.filename or ""
+    if e.filename2:
+        path = f"{path} -> {e.filename2}"
+    hint = {errno.EACCES: "check the permissions of this path (vat writes inside the workspace)",
+            errno.EPERM: "check the permissions of this path (vat writes inside the workspace)",
+            errno.EROFS: "the disk is read-only: copy the workspace somewhere writable",
+            errno.ENOSPC: "the disk is full: free some space and run again (finished stages are kept)",
+            errno.ENOTDIR: "a file stands where vat expects a folder: move it away",
+            errno.EEXIST: "a file stands where vat writes a folder: move it away",
+            errno.EISDIR: "a folder stands where vat writes a file: move it away"}.get(e.errno, "")
+    what = e.strerror or type(e).__name__
+    return f"{path}: {what.lower()}" + (f" ({hint})" if hint else "")
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -360,6 +379,9 @@ def main(argv=None) -> int:
         args.func(args)
     except VatError as e:
         print(f"vat: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the file system said no: permissions, a read-only disk, a file where a folder goes, a full disk
+        print(f"vat: error: {os_error_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("vat: interrupted; finished stages are kept and a re-run resumes after them", file=sys.stderr)

@@ -16,8 +16,8 @@ from pathlib import Path
 
 from .config import Config
 from .survey import load_survey
-from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, read_stamp,  # noqa: F401
-                        stage_stamp, why_stale, workspace, write_stamp)
+from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, locked,  # noqa: F401
+                        read_stamp, stage_stamp, why_stale, workspace, write_stamp)
 
 
 def stage_function(stage: Stage):
@@ -46,16 +46,23 @@ def run_stage(workspace_dir, name: str, cfg: Config | None = None, log=print, ex
     cfg = cfg or Config()
     stage = STAGE_BY_NAME[name]
     stamp = stage_stamp(ws, stage, cfg, external=external_inputs)
-    clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
-    out = _call(stage, fn or stage_function(stage), ws.root, cfg, log, **kwargs)
-    write_stamp(ws, stamp)
+    with locked(ws):
+        clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
+        out = _call(stage, fn or stage_function(stage), ws.root, cfg, log, **kwargs)
+        write_stamp(ws, stamp)
     return out
 
 
 def run(workspace_dir, cfg: Config | None = None, log=print) -> dict:
-    """Run every available stage in order; returns {stage: 'ran' | 'cached' | reason}."""
+    """Run every available stage in order, holding the workspace's lock; returns
+    {stage: 'ran' | 'cached' | reason}."""
     ws = workspace(workspace_dir)
-    cfg = cfg or Config()
+    load_survey(ws.root, check_images=False)  # a wrong folder is named before anything is written to it
+    with locked(ws):
+        return _run(ws, cfg or Config(), log)
+
+
+def _run(ws, cfg: Config, log) -> dict:
     survey = load_survey(ws.root)
     log(f"run: survey {ws.survey}: {len(survey.frames)} frames, {survey.n_images} images, "
         f"cameras {', '.join(survey.cameras)}")

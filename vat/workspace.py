@@ -27,6 +27,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import re
+import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -353,3 +357,68 @@ def why_stale(old: dict | None, new: dict) -> str | None:
     if old.get("code") != new["code"]:
         return "vat's code for it changed" + (" (or the detector model)" if new["stage"] == "detect" else "")
     return "stamp differs"
+
+
+# ------------------------------------------------------------------------- the lock
+
+_HELD: dict[str, list] = {}  # lock path -> [open file, depth]: re-entrant within one process
+TEMP_NAME = re.compile(r"^\..+\.(tmp(\.\w+)?|old)$")  # io.atomic_path / atomic_dir's temporary names
+INPUT_FOLDERS = (SURVEY, TRUTH)  # the user's: never cleaned
+
+
+@contextmanager
+def locked(root):
+    """Hold the workspace's lock (``.vat/lock``, an fcntl lock) while stages write to it:
+    a second vat on the same workspace exits with "workspace busy (pid N)" instead of
+    running the same stages at once.  The kernel drops the lock when its process dies, so
+    a killed run's lock is simply taken over.  On taking it, temporary files that a killed
+    stage left behind are removed."""
+    import fcntl
+    ws = workspace(root)
+    path = ws.stamps / "lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    key = str(path.resolve())
+    if key in _HELD:
+        _HELD[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD[key][1] -= 1
+        return
+    fh = open(path, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        pid = fh.read().strip() or "unknown"
+        fh.close()
+        raise VatError(ws.root, f"workspace busy (pid {pid} is running vat on it); wait for it to finish") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"{os.getpid()}\n")
+    fh.flush()
+    _HELD[key] = [fh, 1]
+    try:
+        clean_temporaries(ws)
+        yield
+    finally:
+        del _HELD[key]
+        fh.close()
+
+
+def clean_temporaries(root) -> list[Path]:
+    """Remove the temporary files and folders (``.NAME.XXXX.tmp``, ``.NAME.old``) a killed
+    stage left in the workspace and its stage folders (never in survey/ or truth/)."""
+    ws = workspace(root)
+    removed = []
+    folders = [ws.root] + [p for p in ws.root.iterdir() if p.is_dir() and not p.is_symlink()
+                           and p.name not in INPUT_FOLDERS and not TEMP_NAME.match(p.name)]
+    for d in folders:
+        for p in d.iterdir():
+            if TEMP_NAME.match(p.name):
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
+                removed.append(p)
+    return removed
