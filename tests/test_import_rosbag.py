@@ -64,9 +64,11 @@ class _Bag:
                                                         data=np.frombuffer(data, np.uint8).copy())
         self.add(t_ns, topic, "sensor_msgs/msg/CompressedImage", msg)
 
-    def camera_info(self, t_ns, topic, frame_id, cam, model="equidistant"):
+    def camera_info(self, t_ns, topic, frame_id, cam, model="equidistant", D=None):
         K = np.array([cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1.0])
-        D = np.array([cam.k1, cam.k2, cam.k3, cam.k4] if model == "equidistant" else [0.0] * 5)
+        if D is None:
+            D = [cam.k1, cam.k2, cam.k3, cam.k4] if model == "equidistant" else [0.0] * 5
+        D = np.asarray(D, float)
         P = np.array([cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1.0, 0])
         roi = self.T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
         kw = dict(D=D, K=K, R=np.eye(3).reshape(-1), P=P) if self.ros1 else dict(d=D, k=K, r=np.eye(3).reshape(-1), p=P)
@@ -241,20 +243,39 @@ def test_cameras_option_picks_topics(orig, tmp_path):
     np.testing.assert_allclose(got.cameras["c0"].T_body_camera, orig.cameras["c4"].T_body_camera, atol=1e-9)
 
 
+def test_plumb_bob_is_pinhole_undistorted_when_it_has_distortion(tmp_path):
+    import cv2
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    import_rosbag(_mini(tmp_path / "b0", model="plumb_bob", img=img), tmp_path / "ws0", log=lambda m: None)
+    s0 = load_survey(tmp_path / "ws0")
+    assert s0.cameras["c0"].camera.params == [20.0, 20.0, 15.5, 11.5]  # zero distortion: PINHOLE as it is
+    np.testing.assert_array_equal(cv2.imread(str(s0.image_path(s0.frames[0], "c0"))), img)
+    D = [-0.2, 0.05, 0.001, -0.002, 0.0]
+    import_rosbag(_mini(tmp_path / "b1", model="plumb_bob", D=D, img=img), tmp_path / "ws1", log=lambda m: None)
+    s1 = load_survey(tmp_path / "ws1")
+    assert type(s1.cameras["c0"].camera).__name__ == "PinholeCamera"
+    K = np.array([[20.0, 0, 15.5], [0, 20.0, 11.5], [0, 0, 1]])
+    got = cv2.imread(str(s1.image_path(s1.frames[0], "c0")))
+    np.testing.assert_array_equal(got, cv2.undistort(img, K, np.array(D), None, K))
+    meta = __import__("json").loads((s1.root / "import.json").read_text())
+    assert meta["cameras"]["c0"]["undistorted"] is True
+
+
 # ------------------------------------------------------------------- bad input
 
 
-def _mini(path, kind="mcap", camera=True, tf=True, body=True, encoding="bgr8"):
+def _mini(path, kind="mcap", camera=True, tf=True, body=True, encoding="bgr8", model="equidistant", D=None, img=None):
     b = _Bag(path, kind)
     cam = FisheyeCamera(32, 24, 20.0, 20.0, 15.5, 11.5)
-    img = np.full((24, 32, 3), 90, np.uint8)
+    img = np.full((24, 32, 3), 90, np.uint8) if img is None else img
     base = "body" if body else "base_link"
     if tf:
         b.tf(T0_NS, [(base, "left_fisheye", np.eye(4))], static=True)
         for k in range(5):
             b.tf(T0_NS + k * 10**8, [(base, "vision", make_T(None, [0.1 * k, 0, 0]))])
     if camera:
-        b.camera_info(T0_NS, "/camera/left/camera_info", "left_fisheye", cam)
+        b.camera_info(T0_NS, "/camera/left/camera_info", "left_fisheye", cam, model=model, D=D)
         for k in range(2):
             b.image(T0_NS + k * 3 * 10**8, "/camera/left/image", "left_fisheye", img, encoding=encoding)
     else:
@@ -314,24 +335,35 @@ def test_bad_bag_leaves_an_existing_empty_folder_empty_and_refuses_a_full_one(tm
 def test_pipeline_gives_the_same_inventory(tiny_workspace, orig, tmp_path):
     import json
     from vat.pipeline import run
-    a = tmp_path / "orig"
-    shutil.copytree(tiny_workspace, a)
-    bag = spot_bag(orig, tmp_path / "b", "mcap")
-    import_rosbag(bag, tmp_path / "imp", log=lambda m: None)
+    a = original_without_dropped_image(tiny_workspace, tmp_path / "orig")
+    import_rosbag(spot_bag(orig, tmp_path / "b", "mcap"), tmp_path / "imp", log=lambda m: None)
     run(a, log=lambda m: None)
     run(tmp_path / "imp", log=lambda m: None)
-    ia = json.loads((a / "inventory.json").read_text())
-    ib = json.loads((tmp_path / "imp" / "inventory.json").read_text())
-    _assert_same_inventory(ia, ib)
+    _assert_same_inventory(json.loads((a / "inventory.json").read_text()),
+                           json.loads((tmp_path / "imp" / "inventory.json").read_text()))
+
+
+def original_without_dropped_image(tiny_workspace, dst):
+    """A copy of the simulated workspace without the image the recordings leave out
+    (DROP): the same input as the imported workspace, so the same inventory is expected."""
+    import csv
+    shutil.copytree(tiny_workspace, dst)
+    path = dst / "survey" / "frames.csv"
+    rows = list(csv.reader(path.open()))
+    row = next(r for r in rows[1:] if r and int(r[0]) == DROP[0])
+    row[rows[0].index(DROP[1])] = ""
+    with path.open("w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
+    return dst
 
 
 def _assert_same_inventory(ia, ib):
-    """The same containers (tag, ISO code, size class), placed within 2 cm and 1 degree."""
+    """The same containers (tag, ISO code, size class), placed within 5 mm and 0.5 degree."""
     ca, cb = ia["containers"], ib["containers"]
-    assert ia["count"] == ib["count"] == len(ca) == len(cb)
+    assert ia["count"] == ib["count"] == len(ca) == len(cb) > 0
     key = lambda c: (str(c.get("tag_id")), str(c.get("iso_code")), str(c.get("size_class")))  # noqa: E731
     for x, y in zip(sorted(ca, key=key), sorted(cb, key=key)):
         assert key(x) == key(y)
-        assert np.linalg.norm(np.subtract(x["center"], y["center"])) < 0.02
+        assert np.linalg.norm(np.subtract(x["center"], y["center"])) < 0.005
         d = (x["heading_deg"] - y["heading_deg"]) % 180
-        assert min(d, 180 - d) < 1.0
+        assert min(d, 180 - d) < 0.5

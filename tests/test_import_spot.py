@@ -3,7 +3,6 @@ with bosdyn-api: Kannala-Brandt intrinsics, a transforms_snapshot per image, JPE
 images, one camera's acquisition times jittered, one image dropped), imported back; and
 bad files."""
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -82,9 +81,10 @@ def _pose_track(survey):
     return lambda t: make_T(rot(t).as_matrix(), pos(t))
 
 
-def spot_folder(survey, out):
+def spot_folder(survey, out, raw=True):
     """Frames 0-2 as one GetImageResponse file each, the rest one ImageResponse per file;
-    cameras c1 and c3 as RAW RGB, the others JPEG; each image's snapshot at its own time."""
+    cameras c1 and c3 as RAW RGB (``raw``), the others JPEG; each image's snapshot at its
+    own time."""
     import cv2
     out.mkdir(parents=True)
     pose = _pose_track(survey)
@@ -97,7 +97,7 @@ def spot_folder(survey, out):
             t = f.timestamp + JITTER.get(cam, (0.0, 0.0))[f.index % 2]
             src = survey.image_path(f, cam)
             rc = survey.cameras[cam]
-            img = dict(jpeg=src.read_bytes()) if k % 2 == 0 else dict(bgr=cv2.imread(str(src)))
+            img = dict(bgr=cv2.imread(str(src))) if raw and k % 2 else dict(jpeg=src.read_bytes())
             rs.append(response(rc.camera, f"{spot}_fisheye_image", f"{spot}_fisheye", T0_S * 10**9 + round(t * 1e9), pose(t),
                                rc.T_body_camera, **img))
         if f.index < 3:
@@ -215,13 +215,14 @@ def test_good_file_then_bad_file_leaves_nothing(tmp_path):
 
 @pytest.mark.slow
 def test_pipeline_gives_the_same_inventory(tiny_workspace, orig, tmp_path):
+    from test_import_rosbag import DROP as BAG_DROP, _assert_same_inventory, original_without_dropped_image
     from vat.pipeline import run
-    a = tmp_path / "orig"
-    shutil.copytree(tiny_workspace, a)
-    import_spot(spot_folder(orig, tmp_path / "capture"), tmp_path / "imp", log=lambda m: None)
+    assert BAG_DROP == DROP
+    a = original_without_dropped_image(tiny_workspace, tmp_path / "orig")
+    # JPEG only: the original's own bytes (a RAW image saved as PNG is the same pixels, but the
+    # pipeline's greyscale reads of a JPEG and of a PNG differ by a grey level here and there)
+    import_spot(spot_folder(orig, tmp_path / "capture", raw=False), tmp_path / "imp", log=lambda m: None)
     run(a, log=lambda m: None)
     run(tmp_path / "imp", log=lambda m: None)
-    ia = json.loads((a / "inventory.json").read_text())
-    ib = json.loads((tmp_path / "imp" / "inventory.json").read_text())
-    from test_import_rosbag import _assert_same_inventory
-    _assert_same_inventory(ia, ib)
+    _assert_same_inventory(json.loads((a / "inventory.json").read_text()),
+                           json.loads((tmp_path / "imp" / "inventory.json").read_text()))
