@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import VatError
 from .io import write_json
-from .iso6346 import CODE_RE, is_valid
+from .iso6346 import CODE_RE, SIZE_TYPE_CLASSES, is_valid
 from .tags import list_images, read_image
 
 # Wrong-kind characters and what they stand for: the four usual OCR confusions, both ways.
@@ -287,8 +287,6 @@ def read_codes(image_bgr: np.ndarray, roi=None) -> list[dict]:
 # ISO 6346 size and type: length code (2 = 20 ft, 4 = 40 ft, L = 45 ft), height code
 # (0 = 8 ft, 2 = 8 ft 6 in, 5 = 9 ft 6 in: high cube), type group letter, type digit.
 _SIZE_TYPE_RE = re.compile(r"^([24L])([0245])([A-Z0-9])([0-9])$")
-_SIZE_CLASSES = {("2", "0"): "20ft", ("2", "2"): "20ft", ("2", "5"): "20ft_hc",
-                 ("4", "0"): "40ft", ("4", "2"): "40ft", ("4", "5"): "40ft_hc"}
 
 
 def size_type_of(text: str) -> str | None:
@@ -312,7 +310,7 @@ def size_class_of(size_type: str | None) -> str | None:
     gives, None for others (45 ft) or None."""
     if not size_type:
         return None
-    return _SIZE_CLASSES.get((size_type[0], size_type[1]))
+    return SIZE_TYPE_CLASSES.get((size_type[0], size_type[1]))
 
 
 def _attach_size_types(codes: list[dict], lines: list[dict]) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from .config import IdentifyConfig
 from .io import write_json
-from .model import SIZE_CLASSES
+from .iso6346 import SIZE_CLASSES
 from .mot import read_mot
 from .survey import load_survey, read_image
 

@@ -1,5 +1,6 @@
 """Writing artifacts safely: everything goes to a temporary name first, then is renamed,
-so an interrupted stage never leaves a half-written file behind."""
+so an interrupted stage never leaves a half-written file behind.  Also the point-cloud PLY
+format that ``reconstruct`` writes and ``model`` and ``inventory`` read."""
 from __future__ import annotations
 
 import json
@@ -8,6 +9,8 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+import numpy as np
 
 from .errors import VatError
 
@@ -79,3 +82,38 @@ def write_text(path, text: str) -> None:
 
 def write_json(path, obj, indent=1) -> None:
     write_text(path, json.dumps(obj, indent=indent) + "\n")
+
+
+# One vertex of a cloud PLY: position (m, the survey's vision frame), colour, the COLMAP
+# point3D_id, its mean reprojection error (px) and how many tracks observed it.
+_CLOUD_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("r", "u1"), ("g", "u1"), ("b", "u1"),
+                         ("id", "<i4"), ("e", "<f4"), ("n", "<i4")])
+
+
+def write_cloud_ply(path, xyz, rgb, ids, err, ntr) -> None:
+    """Writes a binary little-endian PLY (x y z double, red green blue uchar, point3D_id
+    int, error float, n_tracks int); ``xyz`` (N, 3), ``rgb`` (N, 3), the rest (N,)."""
+    n = len(xyz)
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {n}\n"
+              "property double x\nproperty double y\nproperty double z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+              "property int point3D_id\nproperty float error\nproperty int n_tracks\nend_header\n")
+    a = np.empty(n, _CLOUD_DTYPE)
+    if n:
+        a["x"], a["y"], a["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        a["r"], a["g"], a["b"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        a["id"], a["e"], a["n"] = ids, err, ntr
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(a.tobytes())
+
+
+def read_cloud_ply(path) -> dict:
+    """Reads a cloud written by reconstruct: {'xyz', 'rgb', 'point3D_id', 'error', 'n_tracks'}."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    n = int([l for l in data[:end].decode().splitlines() if l.startswith("element vertex")][0].split()[-1])
+    a = np.frombuffer(data[end:end + n * _CLOUD_DTYPE.itemsize], _CLOUD_DTYPE)
+    return {"xyz": np.stack([a["x"], a["y"], a["z"]], 1), "rgb": np.stack([a["r"], a["g"], a["b"]], 1),
+            "point3D_id": a["id"].astype(int), "error": a["e"].astype(float), "n_tracks": a["n"].astype(int)}

@@ -15,6 +15,21 @@ for _c in "ABCDEFGHIJKLMNOPQRSTUVWXYZ":
 
 CODE_RE = re.compile(r"^([A-Z]{3})([UJZ])(\d{6})(\d)$")
 
+SIZE_CLASSES = {  # (length, width, height) m, ISO 668
+    "20ft": (6.058, 2.438, 2.591),
+    "40ft": (12.192, 2.438, 2.591),
+    "20ft_hc": (6.058, 2.438, 2.896),
+    "40ft_hc": (12.192, 2.438, 2.896),
+}
+"""vat's size classes and their outer dimensions (ISO 668): 20 and 40 ft, standard
+(8 ft 6 in) or high cube (9 ft 6 in)."""
+
+# The size-type code painted under the container code: length code (2 = 20 ft, 4 = 40 ft,
+# L = 45 ft), height code (0 = 8 ft, 2 = 8 ft 6 in, 5 = 9 ft 6 in: high cube).
+SIZE_TYPE_CLASSES = {("2", "0"): "20ft", ("2", "2"): "20ft", ("2", "5"): "20ft_hc",
+                     ("4", "0"): "40ft", ("4", "2"): "40ft", ("4", "5"): "40ft_hc"}
+"""(length code, height code) of a size-type code -> the size class it gives (45 ft has none)."""
+
 
 def check_digit(first10: str) -> int:
     """The check digit of the first 10 characters (owner, category, serial)."""

@@ -53,10 +53,10 @@ import numpy as np
 from .. import iso6346
 from ..errors import VatError
 from ..io import read_yaml
-from ..model import SIZE_CLASSES
+from ..iso6346 import SIZE_CLASSES
 
 # The sizes the simulator builds: ISO 668 external (length, width, height), metres, from
-# the model's table.
+# vat.iso6346's table.
 CONTAINER_SIZES = {k: SIZE_CLASSES[k] for k in ("20ft", "40ft", "40ft_hc")}
 # ISO 6346 size-type codes painted under the container code.
 SIZE_TYPE_CODES = {"20ft": "22G1", "40ft": "42G1", "40ft_hc": "45G1"}
