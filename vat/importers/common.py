@@ -168,10 +168,6 @@ class TFBuffer:
             T = T @ E
         return T
 
-    def is_static(self, a: str, b: str) -> bool:
-        chain = self.path(a, b) or []
-        return all((self.edges.get((f, g)) or self.edges.get((g, f))).static for f, g in zip(chain[:-1], chain[1:]))
-
 
 def clean_rotation(T) -> np.ndarray:
     """The transform with its rotation re-orthonormalised (quaternion round trip)."""
