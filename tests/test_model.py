@@ -5,8 +5,10 @@ import pytest
 
 from vat.config import ModelConfig
 from vat.geometry import box_corners, heading_error_deg, invert_T, make_T
-from vat.model import (SIZE_CLASSES, Observation, Sphere, TrackCloud, _projected_box, build_models, estimate_yaw,
-                       fit_cuboid, fit_sphere_ransac, merge_spheres, sphere_overlap)
+from vat.iso6346 import SIZE_CLASSES
+from vat.model import (Observation, Sphere, TrackCloud, build_models, estimate_yaw, fit_cuboid, fit_sphere_ransac,
+                       merge_spheres, sphere_overlap)
+from vat.model.cuboid import _projected_box
 from vat.simulate.route import spot_cam_rig
 
 RIG = spot_cam_rig(1.0)
@@ -203,7 +205,7 @@ def test_sphere_mode_in_build_models():
 def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
     """A track keeps the points inside its boxes in four of five frames (a tight row's
     neighbour strip is inside in about half); a sparse far track falls back to half."""
-    import vat.model as M
+    import vat.model.points as M
     rng = np.random.default_rng(3)
     dense = rng.uniform([0, 0, 0.5], [2.4, 0.05, 2.5], (200, 3))  # one door end, 200 points
     strip = rng.uniform([2.6, 0, 0.5], [3.0, 0.05, 2.5], (40, 3))  # the neighbour's edge
@@ -221,11 +223,12 @@ def test_a_model_nothing_places_or_names_is_dropped(monkeypatch):
     """A model whose cost stays flat over more than half a container's width, with no tag
     and no firm code, is clutter (a pallet stack beside a container): it is dropped; the
     same model with a tag is kept, since that container exists wherever it stands."""
-    import vat.model as M
+    import vat.model.stage as M  # build_models calls fit_cuboid from there
+    from vat.model import Cuboid
     rng = np.random.default_rng(4)
     size = SIZE_CLASSES["20ft"]
     for unc, tag, kept in ((2.0, None, 0), (2.0, 7, 1), (0.2, None, 1)):
-        fit = M.Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, unc, 60)
+        fit = Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, unc, 60)
         monkeypatch.setattr(M, "fit_cuboid", lambda *a, **k: fit)
         t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.5], [8, 3.85, 2.5], (400, 3)), np.arange(400), [], tag_id=tag)
         assert len(build_models([t], 0.0, ModelConfig())) == kept
@@ -317,7 +320,7 @@ def test_a_chain_of_overlapping_fits_does_not_join_tracks_seen_apart():
 
 
 def test_firm_identities_and_the_size_class_most_tracks_read():
-    from vat.model import _size_hint
+    from vat.model.merge import _size_hint
     t = TrackCloud("c1:1", np.zeros((0, 3)), np.zeros(0, int), [], tag_id=24, tag_votes={24: 1})
     assert t.firm_tag is None  # one frame's tag can be a neighbour's, caught by a spanning box
     t.tag_votes = {24: 3}
@@ -335,10 +338,11 @@ def test_firm_identities_and_the_size_class_most_tracks_read():
 def test_a_model_lower_than_any_container_is_dropped(monkeypatch):
     """Points that stay below 60 % of a container's height are a car or a pallet stack,
     whatever tag a box around them caught."""
-    import vat.model as M
+    import vat.model.stage as M  # build_models calls fit_cuboid from there
+    from vat.model import Cuboid
     rng = np.random.default_rng(5)
     size = SIZE_CLASSES["20ft"]
-    fit = M.Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, 0.2, 60)
+    fit = Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, 0.2, 60)
     monkeypatch.setattr(M, "fit_cuboid", lambda *a, **k: fit)
     for top, kept in ((1.2, 0), (2.5, 1)):
         t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.3], [8, 3.85, top], (400, 3)), np.arange(400), [], tag_id=7)
@@ -347,7 +351,7 @@ def test_a_model_lower_than_any_container_is_dropped(monkeypatch):
 
 def test_box_views_cost_is_the_mean_one_minus_iou_over_the_views():
     """The vectorised 2D term equals the per-view projection (``_projected_box``)."""
-    from vat.model import _BoxViews
+    from vat.model.cuboid import _BoxViews
     rng = np.random.default_rng(9)
     t = track(rng, "c1:1", (9.0, -6.0), 0.2, "40ft", "c3")
     t2 = track(rng, "c2:2", (9.0, -6.0), 0.2, "40ft", "c2", xs=np.arange(-8, 2, 0.6))

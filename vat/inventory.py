@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import VatError
-from .io import atomic_path, write_json, write_text
+from .io import atomic_path, read_cloud_ply, write_json, write_text
 
 CSV_FIELDS = ["id", "tag_id", "iso_code", "iso_code_votes", "x", "y", "z", "size_class", "heading_deg", "n_points", "cameras",
               "tracks", "first_frame", "last_frame", "uncertainty_m"]
@@ -110,7 +110,6 @@ def model_mesh(m: dict):
 def scene_geometry(workspace, models: list[dict]):
     """Open3D geometries of the scene: coloured points, model meshes, the trajectory."""
     import open3d as o3d
-    from .reconstruct import read_cloud_ply
     from .survey import load_survey
     ws = Path(workspace)
     index = json.loads((ws / "clouds" / "index.json").read_text())["tracks"] if (ws / "clouds" / "index.json").is_file() else {}

@@ -1,0 +1,233 @@
+"""Which track models are one container: grouping fitted tracks by footprint overlap
+(never across identities, nor across tracks one camera saw side by side), absorbing
+partial views into the container they lie on, dropping models that are no container, and
+refitting models left standing inside one another clear of each other."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import convex_overlap_area
+from ..unionfind import UnionFind
+from .clouds import TrackCloud
+from .cuboid import AVOID_WEIGHT, Cuboid, interpenetration
+
+MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's whole scale found no other place
+# A container's walls rise to its roof, 2.59 m, and a camera on the ground sees their top
+# edge; points that stay below 60 % of that (1.55 m) belong to something lower than any
+# container: a car (about 1.5 m), a stack of pallets.
+MIN_HEIGHT_SHARE = 0.6
+
+
+def _footprint_iou(a: Cuboid, b: Cuboid, of_smaller: bool = False) -> float:
+    """IoU of two footprints; with ``of_smaller`` the intersection over the smaller
+    footprint instead."""
+    inter = convex_overlap_area(a.footprint(), b.footprint())
+    area_a, area_b = a.size[0] * a.size[1], b.size[0] * b.size[1]
+    den = min(area_a, area_b) if of_smaller else area_a + area_b - inter
+    return inter / den if den > 0 else 0.0
+
+
+def _identity_conflict(ta, tb) -> bool:
+    return any(x is not None and y is not None and x != y for x, y in zip(ta, tb))
+
+
+def seen_apart(tracks: list[TrackCloud], min_frames: int = 2, max_share: float = 0.1) -> set[tuple[int, int]]:
+    """Pairs of tracks (i < j) that show two objects: the same camera saw both at once, in
+    at least ``min_frames`` frames, side by side (in the median frame less than
+    ``max_share`` of the smaller box overlaps the other).  The detector and tracker kept
+    them apart, so no chain of overlapping 3D fits may join them: in a row standing end to
+    end, a box that spans two neighbours overlaps the fits of both.  A box inside another
+    (a part and the whole) is not apart.  Measured with the shipped detector: neighbours
+    standing end to end 0.3 m apart (``yard_rows`` row B) overlap by 0 to 2 % of the smaller
+    box; two tracks on parts of one container (``thesis_sunny``) by 12 to 35 %."""
+    by_cam: dict[str, list[int]] = {}
+    for i, t in enumerate(tracks):
+        by_cam.setdefault(t.name.split(":")[0], []).append(i)
+    boxes = [{f: o.box for f, o in zip(t.frames, t.observations)} for t in tracks]
+    out = set()
+    for idx in by_cam.values():
+        for a, i in enumerate(idx):
+            for j in idx[a + 1:]:
+                common = boxes[i].keys() & boxes[j].keys()
+                if len(common) < min_frames:
+                    continue
+                shares = [_overlap_of_smaller(boxes[i][f], boxes[j][f]) for f in common]
+                if float(np.median(shares)) < max_share:
+                    out.add((min(i, j), max(i, j)))
+    return out
+
+
+def _overlap_of_smaller(a, b) -> float:
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    small = min((a[2] - a[0]) * (a[3] - a[1]), (b[2] - b[0]) * (b[3] - b[1]))
+    return ix * iy / max(small, 1e-9)
+
+
+def _groups_apart(apart: set, ga, gb) -> bool:
+    return any((min(i, j), max(i, j)) in apart for i in ga for j in gb)
+
+
+def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: list[np.ndarray] | None = None,
+                 overlap: float = 0.30, support: float = 0.5, apart: set | None = None) -> list[list[int]]:
+    """Which tracks show the same container (union-find).
+
+    Two fitted tracks are one container when their footprints overlap (IoU > ``overlap``):
+    neighbours in a tight row do not overlap at all.  Shared 3D points alone are not
+    enough, because a keypoint inside two overlapping track boxes belongs to both tracks
+    whichever container it lies on.  A track too small to fit joins the container whose
+    footprint holds at least ``support`` of its points.  Tracks with different identities
+    (tag ID, ISO code) are never joined, nor two groups holding tracks ``seen_apart``."""
+    n = len(tracks)
+    sets = UnionFind(n)
+    ident = [[t.firm_tag, t.strong_code] for t in tracks]  # per set (at its root): its tag and code
+    members = {i: [i] for i in range(n)}  # root -> the set's tracks
+    apart = apart or set()
+
+    def union(a, b):
+        ra, rb = sets.find(a), sets.find(b)
+        if ra == rb or _identity_conflict(ident[ra], ident[rb]) or _groups_apart(apart, members[ra], members[rb]):
+            return
+        # no conflict: where both sets carry an identity it is the same one
+        joined = [x if x is not None else y for x, y in zip(ident[ra], ident[rb])]
+        both = members.pop(ra) + members.pop(rb)
+        root = sets.union(ra, rb)
+        ident[root], members[root] = joined, both
+
+    fitted = [i for i in range(n) if fits[i] is not None]
+    pairs = []
+    for a, i in enumerate(fitted):
+        for j in fitted[a + 1:]:
+            if np.linalg.norm(fits[i].centre[:2] - fits[j].centre[:2]) > 15:
+                continue
+            iou = _footprint_iou(fits[i], fits[j])
+            if iou > overlap:
+                pairs.append((iou, i, j))
+    for _, i, j in sorted(pairs, reverse=True):
+        union(i, j)
+    if clouds is not None:
+        for i in range(n):
+            if fits[i] is not None or not len(clouds[i]):
+                continue
+            share = [(float(fits[j].contains_xy(clouds[i][:, :2], margin=0.3).mean()), j) for j in fitted]
+            if share:
+                best, j = max(share)
+                if best >= support:
+                    union(j, i)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(sets.find(i), []).append(i)
+    return list(groups.values())
+
+
+def _drop_non_containers(fitted, tracks, ground_z):
+    """Models that are no container, or add nothing: one whose points stay below
+    ``MIN_HEIGHT_SHARE`` of its height (lower than any container), and one left unplaced
+    (its cost flat over more than half a container's width) whose identity, if any, a
+    placed model already carries: nothing fixes where it stands, and nothing new says
+    which container it is."""
+    fitted = [f for f in fitted if np.percentile(f[2][:, 2] - ground_z, 98) >= MIN_HEIGHT_SHARE * f[1].size[2]]
+
+    def identity(g):
+        return {(k, v) for k, v in zip(("tag", "code"), _group_identity(tracks, g)) if v is not None}
+    placed = [fit.reported_uncertainty_m <= fit.size[1] / 2 for _, fit, _ in fitted]
+    known = set().union(*(identity(g) for (g, _, _), p in zip(fitted, placed) if p))
+    return [f for f, p in zip(fitted, placed) if p or identity(f[0]) - known]
+
+
+def _size_hint(tracks) -> str | None:
+    """The size class that more than half of the tracks' size-type codes give (None when
+    none was read or no class holds a majority).  One track whose box spans a neighbour
+    can read the neighbour's code; it must not unfix the class the others agree on."""
+    from collections import Counter
+    from ..codes import size_class_of  # lazily: vat.codes loads OpenCV
+    votes = Counter(c for c in (size_class_of(t.firm_size_type) for t in tracks if t.firm_size_type) if c is not None)
+    if not votes:
+        return None
+    cls, n = votes.most_common(1)[0]
+    return cls if 2 * n > sum(votes.values()) else None
+
+
+def _group_identity(tracks, g) -> list:
+    """[tag ID, firm ISO code] of a group of tracks (the first found of each, or None)."""
+    tag = next((tracks[i].firm_tag for i in g if tracks[i].firm_tag is not None), None)
+    code = next((tracks[i].strong_code for i in g if tracks[i].strong_code is not None), None)
+    return [tag, code]
+
+
+def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10, support=0.5, interpenetrate=0.3):
+    """A smaller model most of whose points lie on a bigger model (inside its footprint
+    grown by ``margin``, less than a tight row's gap) is part of that container: a small
+    track's partial view fitted on its own lands beside the container it shows.  So is one
+    whose footprint overlaps the bigger one's by more than ``interpenetrate`` of its own
+    area: two containers on the ground cannot stand in one place (tight rows do not
+    overlap at all).  Not across different identities, nor between tracks ``seen_apart``."""
+    changed = True
+    while changed:
+        changed = False
+        fitted.sort(key=lambda f: f[1].n_points, reverse=True)
+        for a in range(len(fitted) - 1, 0, -1):
+            g_small, fit_small, pts = fitted[a]
+            for b in range(a):
+                g_big, fit_big, _ = fitted[b]
+                if (fit_big.contains_xy(pts[:, :2], margin).mean() < support
+                        and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate):
+                    continue
+                if (_identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big))
+                        or _groups_apart(apart, g_small, g_big)):
+                    continue
+                g = g_big + g_small
+                fit, p = fit_group(g)
+                if fit is None:
+                    continue
+                fitted[b] = (g, fit, p)
+                del fitted[a]
+                changed = True
+                break
+            if changed:
+                break
+    return fitted
+
+
+def _separate(fitted, fit_group):
+    """Models left standing inside one another (their tracks may not be merged: different
+    identities, or seen apart) are refitted with the others' footprints to avoid.  Each
+    round refits every such model and moves the one whose fit cost rises least (among the
+    refits that lower fit cost plus overlap penalty): of two overlapping models, the one
+    whose evidence pins it less gives way.  This is what turns a door end fitted as a long
+    side, lying across its neighbours in a tight row, back to stand between them.  A
+    model's refit is kept from round to round unless a model moved within 26 m of it: the
+    overlap test ignores footprints whose centres are 13 m apart (two 40 ft half lengths),
+    and a refit's candidates stay within about as much of where the model stood."""
+    cache: dict[int, tuple | None] = {}  # model index -> (rise, refit) or None (no move)
+
+    def candidate(k):
+        g, fit, _ = fitted[k]
+        others = [f[1].footprint() for m, f in enumerate(fitted) if m != k]
+        now = interpenetration(fit.footprint(), others)
+        if now <= 0:
+            return None
+        new, pts = fit_group(g, avoid=others)
+        if new is None:
+            return None
+        after = interpenetration(new.footprint(), others)
+        rise = new.cost - fit.cost
+        if new.cost + AVOID_WEIGHT * after >= fit.cost + AVOID_WEIGHT * now - 1e-6 or rise > MAX_REFIT_RISE:
+            return None
+        return rise, (g, new, pts)
+
+    for _ in range(2 * len(fitted)):
+        for k in range(len(fitted)):
+            if k not in cache:
+                cache[k] = candidate(k)
+        moves = [(c[0], k) for k, c in cache.items() if c is not None]
+        if not moves:
+            break
+        _, k = min(moves)
+        old = fitted[k][1].centre[:2]
+        fitted[k] = cache[k][1]
+        moved = (old, fitted[k][1].centre[:2])
+        for m in list(cache):
+            if m == k or min(np.linalg.norm(fitted[m][1].centre[:2] - c) for c in moved) < 26.0:
+                del cache[m]
+    return fitted

@@ -1,0 +1,71 @@
+"""Cleaning a track's cloud: ground and outliers out, only the points inside the track's own
+boxes, split into objects (DBSCAN)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry import transform_points
+from .clouds import TrackCloud
+
+
+def clean_points(xyz: np.ndarray, ground_z: float, max_height: float = 3.3) -> np.ndarray:
+    """Drop ground points, points above any container, and statistical outliers (Open3D)."""
+    import open3d as o3d
+    keep = (xyz[:, 2] > ground_z + 0.12) & (xyz[:, 2] < ground_z + max_height)
+    xyz = xyz[keep]
+    if len(xyz) >= 30:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+        _, idx = pc.remove_statistical_outlier(nb_neighbors=16, std_ratio=2.5)
+        xyz = xyz[np.asarray(idx, dtype=int)]
+    return xyz
+
+
+def inside_track_boxes(xyz: np.ndarray, observations: list, min_share: float = 0.5, max_obs: int = 24) -> np.ndarray:
+    """Mask of the points that project inside the track's own boxes in at least
+    ``min_share`` of the track's frames where they fall in the image.  Features are taken
+    from slightly enlarged boxes, so a track's cloud also holds a strip of whatever stands
+    next to its container (the neighbour 0.25 m away in a tight row); those points lie
+    outside the box in nearly every frame."""
+    return _inside_box_masks(xyz, observations, (min_share,), max_obs)[0]
+
+
+def _inside_box_masks(xyz: np.ndarray, observations: list, shares, max_obs: int = 24) -> list[np.ndarray]:
+    """``inside_track_boxes`` for several shares from one projection of the points."""
+    if not len(xyz) or not observations:
+        return [np.ones(len(xyz), bool) for _ in shares]
+    obs = observations[:: max(1, len(observations) // max_obs)]
+    inside = np.zeros(len(xyz), int)
+    seen = np.zeros(len(xyz), int)
+    for ob in obs:
+        uv, valid = ob.camera.project(transform_points(ob.cam_from_world, xyz))
+        in_img = valid & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < ob.camera.width) & (uv[:, 1] < ob.camera.height)
+        x1, y1, x2, y2 = ob.box
+        inb = in_img & (uv[:, 0] >= x1) & (uv[:, 0] <= x2) & (uv[:, 1] >= y1) & (uv[:, 1] <= y2)
+        seen += in_img
+        inside += inb
+    return [(seen == 0) | (inside >= share * seen) for share in shares]
+
+
+def _own_points(t: "TrackCloud", ground_z: float, min_points: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The track's cleaned points that lie inside its own boxes in four of five frames, and
+    their DBSCAN clusters (``split_objects``, largest first); a track whose object (the
+    largest cluster) falls short of ``min_points`` at that bar (a far container's sparse
+    face) keeps those inside in half of them."""
+    strict_mask, half_mask = _inside_box_masks(t.xyz, t.observations, (0.8, 0.5))
+    strict = clean_points(t.xyz[strict_mask], ground_z)
+    parts = split_objects(strict)
+    if parts and len(parts[0]) >= min_points:
+        return strict, parts
+    half = clean_points(t.xyz[half_mask], ground_z)
+    return half, split_objects(half)
+
+
+def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> list[np.ndarray]:
+    """DBSCAN clusters (Open3D) of a cloud that may hold more than one object, largest first."""
+    import open3d as o3d
+    if len(xyz) < min_points:
+        return [xyz] if len(xyz) else []
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    labels = np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points))
+    out = [xyz[labels == k] for k in range(labels.max() + 1)]
+    return sorted(out, key=len, reverse=True)

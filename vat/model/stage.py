@@ -1,0 +1,172 @@
+"""The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ModelConfig
+from ..errors import VatError
+from ..geometry import invert_T
+from ..io import read_cloud_ply, write_json
+from .clouds import Observation, TrackCloud
+from .cuboid import fit_cuboid
+from .merge import _absorb_supported, _drop_non_containers, _separate, _size_hint, group_tracks, seen_apart
+from .points import _own_points
+from .sphere import merge_spheres
+
+SPOT_BODY_HEIGHT = 0.52  # m: Spot's body frame above the ground while walking
+
+
+def _ground_z(survey) -> float:
+    z = np.median([f.T_vision_body[2, 3] for f in survey.frames])
+    return float(z - SPOT_BODY_HEIGHT)
+
+
+def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
+    """Track clouds from ``clouds/`` with their observations from the tracks and survey."""
+    from ..mot import read_mot
+    ws = Path(workspace)
+    index_path = ws / "clouds" / "index.json"
+    if not index_path.is_file():
+        raise VatError(index_path, "not found: run `vat reconstruct` first")
+    index = json.loads(index_path.read_text())["tracks"]
+    tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"
+    rows = {}
+    for cam in survey.cameras:
+        p = tdir / f"{cam}.txt"
+        if p.is_file():
+            rows[cam] = read_mot(p)
+    frames = {f.index: f for f in survey.frames}
+    out = []
+    for name, meta in sorted(index.items()):
+        cl = read_cloud_ply(ws / "clouds" / meta["file"])
+        cam, tid = meta["camera"], int(meta["track_id"])
+        obs, fr = [], []
+        r = rows.get(cam)
+        if r is not None:
+            for row in r[r[:, 1] == tid]:
+                f = frames.get(int(row[0]) - 1)
+                if f is None or cam not in f.images:
+                    continue
+                cfw = survey.cam_from_world(f, cam)
+                obs.append(Observation(survey.cameras[cam].camera, cfw,
+                                       np.array([row[2], row[3], row[2] + row[4], row[3] + row[5]]),
+                                       invert_T(cfw)[:3, 3]))
+                fr.append(f.index)
+        out.append(TrackCloud(name, cl["xyz"], cl["point3D_id"], obs, frames=fr))
+    return out
+
+
+def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
+    """Per-track tag IDs and ISO codes from the identify stage's ``tags.json``/``codes.json``."""
+    ws = Path(workspace)
+    by_name = {t.name: t for t in tracks}
+    for fname, key, attr in (("tags.json", "tag_id", "tag_id"), ("codes.json", "code", "iso_code")):
+        p = ws / fname
+        if not p.is_file():
+            continue
+        doc = json.loads(p.read_text())
+        for tr in doc.get("tracks", []):
+            t = by_name.get(tr.get("track"))
+            if t is None:
+                continue
+            if tr.get(key) is not None:
+                setattr(t, attr, tr[key])
+            if attr == "tag_id":
+                t.tag_votes = {int(k): int(v) for k, v in (tr.get("votes") or {}).items()}
+            if attr == "iso_code":
+                t.code_votes = dict(tr.get("votes") or ({tr[key]: 1} if tr.get(key) else {}))
+                t.size_type = tr.get("size_type")
+                t.size_type_votes = dict(tr.get("size_type_votes") or {})
+
+
+def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
+    """Models (dicts, the inventory's rows before formatting) from the track clouds."""
+    own = [_own_points(t, ground_z, cfg.cuboid_min_points) for t in tracks]
+    cleaned = [xyz for xyz, _ in own]
+    if cfg.kind == "sphere":
+        clouds = []
+        for x, parts in own:
+            clouds.append(parts[0] if parts else x[:0])
+        out = []
+        for s, idx in merge_spheres(clouds, cfg):
+            out.append(_model_dict([tracks[i] for i in idx], s.centre, None, None, None, s.inliers, radius=s.radius))
+        log(f"model: {len(tracks)} track clouds -> {len(out)} sphere models (thesis method)")
+        return out
+    if cfg.kind != "cuboid":
+        raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
+    fits, mains = [], []
+    for t, (xyz, parts) in zip(tracks, own):
+        mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
+        ok = parts and len(parts[0]) >= cfg.cuboid_min_points
+        fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
+    apart = seen_apart(tracks)
+    groups = group_tracks(tracks, fits, cleaned, apart=apart)
+
+    def fit_group(g, avoid=None):
+        # the tracks' objects together; not split again, since a container's face seen
+        # from afar is sparse and DBSCAN would cut it into pieces
+        xyz = np.concatenate([mains[i] for i in g])
+        if len(xyz) < cfg.cuboid_min_points:
+            return None, None  # a few stray points that no container explains
+        fit = fit_cuboid(xyz, [o for i in g for o in tracks[i].observations], ground_z,
+                         size_class=_size_hint([tracks[i] for i in g]), avoid=avoid)
+        if fit is None or fit.residual_m > cfg.cuboid_max_residual:
+            return None, None
+        return fit, xyz
+    fitted = [(g, *fit_group(g)) for g in groups]
+    fitted = [f for f in fitted if f[1] is not None]
+    fitted = _absorb_supported(fitted, tracks, fit_group, apart)
+    fitted = _separate(_drop_non_containers(fitted, tracks, ground_z), fit_group)
+    models = []
+    for g, fit, _ in fitted:
+        models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
+    log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
+    return models
+
+
+def _summed_votes(per_track) -> dict:
+    """Frames per value over tracks, from (votes, value) pairs; a track without vote counts
+    gives its value one vote."""
+    out: dict = {}
+    for votes, value in per_track:
+        for k, n in (votes or ({value: 1} if value is not None else {})).items():
+            out[k] = out.get(k, 0) + n
+    return out
+
+
+def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:
+    tags = _summed_votes((t.tag_votes, t.tag_id) for t in tracks)
+    tag = max(tags, key=lambda k: (tags[k], -k)) if tags else None
+    votes = _summed_votes((t.code_votes, t.iso_code) for t in tracks)
+    code = max(votes, key=lambda c: (votes[c], c)) if votes else None
+    code_votes = votes.get(code, 0) if code else 0
+    frames = sorted({f for t in tracks for f in t.frames})
+    d = {"center": [round(float(v), 4) for v in centre], "tag_id": tag, "iso_code": code, "iso_code_votes": code_votes,
+         "size_class": size_class, "heading_deg": None if yaw is None else round(float(np.degrees(yaw)), 3),
+         "footprint": None, "n_points": int(n_points), "tracks": sorted(t.name for t in tracks),
+         "cameras": sorted({t.name.split(":")[0] for t in tracks}),
+         "first_frame": frames[0] if frames else None, "last_frame": frames[-1] if frames else None,
+         "uncertainty_m": None, "radius": None if radius is None else round(float(radius), 4)}
+    if fit is not None:
+        d["footprint"] = fit.footprint().round(4).tolist()
+        d["size"] = [float(v) for v in fit.size]
+        d["uncertainty_m"] = round(fit.reported_uncertainty_m, 3)
+    return d
+
+
+def model_workspace(workspace, cfg: ModelConfig | None = None, log=print, tracks_dir=None) -> list[dict]:
+    """The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``."""
+    from ..survey import load_survey
+    cfg = cfg or ModelConfig()
+    ws = Path(workspace)
+    survey = load_survey(ws, check_images=False)
+    tracks = load_track_clouds(ws, survey, tracks_dir)
+    attach_identities(ws, tracks)
+    models = build_models(tracks, _ground_z(survey), cfg, log=log)
+    for i, m in enumerate(models):
+        m["id"] = f"V{i + 1:03d}"
+    write_json(ws / "models.json", {"kind": cfg.kind, "containers": models})
+    return models
