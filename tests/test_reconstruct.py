@@ -8,7 +8,8 @@ import pytest
 
 from vat.config import ReconstructConfig
 from vat.errors import VatError
-from vat.reconstruct import distance_to_box_surface, read_cloud_ply, reconstruct
+from vat.io import read_cloud_ply
+from vat.reconstruct import distance_to_box_surface, reconstruct
 from vat.survey import load_survey
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +40,7 @@ def test_occluder_votes_hit_what_stands_in_front_of_the_dominant_face():
     """A container's long wall (y = 10) and its end face (x = 3, behind the wall's plane as
     seen from the cameras), a car in front of the wall and ground before it: in every image
     the car and the ground are voted occluders, both faces of the container never."""
-    from vat.reconstruct import _occluder_votes
+    from vat.reconstruct.occluders import _occluder_votes
     rng = np.random.default_rng(3)
     wall = np.c_[rng.uniform(-3, 3, 200), np.full(200, 10.0), rng.uniform(0.2, 2.6, 200)]
     end = np.c_[np.full(40, 3.0), rng.uniform(10.2, 12.0, 40), rng.uniform(0.2, 2.6, 40)]

@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from vat.config import ReconstructConfig  # noqa: E402
 from vat.geometry import box_corners  # noqa: E402
-from vat.reconstruct import DEFAULTS, distance_to_box_surface, read_cloud_ply, reconstruct  # noqa: E402
+from vat.io import read_cloud_ply  # noqa: E402
+from vat.reconstruct import DEFAULTS, distance_to_box_surface, reconstruct  # noqa: E402
 
 CAR_SIZE = (4.4, 1.8, 1.5)  # the simulator's car (vat/simulate/__init__.py), metres
 

@@ -35,7 +35,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from vat.reconstruct import _enlarge, distance_to_box_surface, load_tracks, reconstruct  # noqa: E402
+from vat.reconstruct import distance_to_box_surface, load_tracks, reconstruct  # noqa: E402
+from vat.reconstruct.features import _enlarge  # noqa: E402
 from vat.survey import load_survey  # noqa: E402
 
 

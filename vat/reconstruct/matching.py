@@ -1,0 +1,158 @@
+"""Step 2, matching: which views are paired (within a track; across tracks from a first
+triangulation) and the matches between two views (ratio test, mutual, epipolar and
+cheirality checks under the known poses)."""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+
+from ..geometry import PinholeCamera, invert_T
+from .features import ImageData, _in_sorted
+
+
+def _skew(t):
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def epipolar_distance_px(im1: ImageData, im2: ImageData, i1, i2, cam1, cam2):
+    """Distance (pixels) of matches to their epipolar lines, the larger of both images.
+
+    Pinhole: the exact point-to-line distance in pixels.  Fisheye: the angle between the
+    ray and the epipolar plane, times the mean focal length (the distance on the
+    undistorted tangent plane, in pixels)."""
+    T21 = im2.cfw @ invert_T(im1.cfw)
+    R, t = T21[:3, :3], T21[:3, 3]
+    if np.linalg.norm(t) < 1e-9:
+        return np.full(len(i1), np.inf)
+    E = _skew(t / np.linalg.norm(t)) @ R
+    if isinstance(cam1, PinholeCamera) and isinstance(cam2, PinholeCamera):
+        F = np.linalg.inv(cam2.K).T @ E @ np.linalg.inv(cam1.K)
+        x1 = np.c_[im1.xy[i1], np.ones(len(i1))]
+        x2 = np.c_[im2.xy[i2], np.ones(len(i2))]
+        l2 = x1 @ F.T
+        l1 = x2 @ F
+        d2 = np.abs(np.sum(l2 * x2, axis=1)) / np.maximum(np.hypot(l2[:, 0], l2[:, 1]), 1e-12)
+        d1 = np.abs(np.sum(l1 * x1, axis=1)) / np.maximum(np.hypot(l1[:, 0], l1[:, 1]), 1e-12)
+        return np.maximum(d1, d2)
+    r1, r2 = im1.rays[i1], im2.rays[i2]
+    n2 = r1 @ E.T          # epipolar plane normals in camera 2
+    n1 = r2 @ E            # and in camera 1
+    s2 = np.abs(np.sum(n2 * r2, axis=1)) / np.maximum(np.linalg.norm(n2, axis=1), 1e-12)
+    s1 = np.abs(np.sum(n1 * r1, axis=1)) / np.maximum(np.linalg.norm(n1, axis=1), 1e-12)
+    f1 = 0.5 * (cam1.fx + cam1.fy)
+    f2 = 0.5 * (cam2.fx + cam2.fy)
+    return np.maximum(np.arcsin(np.clip(s1, 0, 1)) * f1, np.arcsin(np.clip(s2, 0, 1)) * f2)
+
+
+def _cheirality(im1, im2, i1, i2, max_depth):
+    """Midpoint triangulation of each match: True where the point lies in front of both
+    cameras and within max_depth."""
+    C1 = invert_T(im1.cfw)[:3, 3]
+    C2 = invert_T(im2.cfw)[:3, 3]
+    d1 = im1.rays[i1] @ invert_T(im1.cfw)[:3, :3].T
+    d2 = im2.rays[i2] @ invert_T(im2.cfw)[:3, :3].T
+    b = C2 - C1
+    a11 = np.sum(d1 * d1, 1)
+    a12 = -np.sum(d1 * d2, 1)
+    a22 = np.sum(d2 * d2, 1)
+    r1 = d1 @ b
+    r2 = -(d2 @ b)
+    det = a11 * a22 - a12 * a12
+    ok = np.abs(det) > 1e-12
+    det = np.where(ok, det, 1.0)
+    s = (r1 * a22 - a12 * r2) / det
+    u = (a11 * r2 - a12 * r1) / det
+    return ok & (s > 0) & (u > 0) & (s < max_depth) & (u < max_depth)
+
+
+def match_pair(im1: ImageData, idx1, im2: ImageData, idx2, survey, cfg, opts, matcher):
+    """Ratio-test, mutual, epipolar-verified matches between two feature subsets; (M, 2)
+    array of feature indices (in im1, in im2)."""
+    if len(idx1) < 2 or len(idx2) < 2:
+        return np.empty((0, 2), int)
+    d1, d2 = im1.desc[idx1], im2.desc[idx2]
+    m12 = matcher.knnMatch(d1, d2, k=2)
+    m21 = matcher.knnMatch(d2, d1, k=1)
+    best21 = np.full(len(idx2), -1)
+    for m in m21:
+        if m:
+            best21[m[0].queryIdx] = m[0].trainIdx
+    pairs = []
+    for m in m12:
+        if len(m) == 2 and m[0].distance < cfg.ratio * m[1].distance and best21[m[0].trainIdx] == m[0].queryIdx:
+            pairs.append((m[0].queryIdx, m[0].trainIdx))
+    if not pairs:
+        return np.empty((0, 2), int)
+    p = np.array(pairs)
+    i1, i2 = idx1[p[:, 0]], idx2[p[:, 1]]
+    cam1, cam2 = survey.cameras[im1.cam].camera, survey.cameras[im2.cam].camera
+    good = epipolar_distance_px(im1, im2, i1, i2, cam1, cam2) <= cfg.epipolar_px
+    good &= _cheirality(im1, im2, i1, i2, opts["max_depth_m"])
+    return np.stack([i1[good], i2[good]], axis=1)
+
+
+def intra_track_pairs(images, tracks, cfg, opts):
+    """(image_a, image_b, track, track) pairs: each track with its next frame_window-1
+    views (the thesis' consecutive triples) and at far_offsets (baseline)."""
+    offsets = sorted(set(range(1, max(2, cfg.frame_window))) | set(int(o) for o in opts["far_offsets"]))
+    pairs = set()
+    for key, ids in tracks.items():
+        for a in range(len(ids)):
+            for o in offsets:
+                if a + o < len(ids):
+                    pairs.add((ids[a], ids[a + o], key, key))
+    return sorted(pairs)
+
+
+def _cross_track_pairs(images, tracks, pts, survey, opts):
+    """Pairs of views of two different tracks that see the same points: track A's first-pass
+    points projected into each view of track B (survey poses) must mostly fall inside B's
+    box; each such view of B is paired with the views of A whose direction to those points
+    is closest."""
+    from ..geometry import transform_points
+    pts_of = defaultdict(list)
+    for X, obs in pts:
+        ks = set()
+        for i, f in obs:
+            for key, idx in images[i].members.items():
+                if _in_sorted(idx, f):
+                    ks.add(key)
+        for k in ks:
+            pts_of[k].append(X)
+    pairs = set()
+    max_ang = math.cos(math.radians(opts["cross_max_angle_deg"]))
+    for ka, Xs in pts_of.items():
+        if len(Xs) < 10:
+            continue
+        X = np.array(Xs)
+        ca = np.median(X, axis=0)
+        views_a = tracks[ka]
+        dirs_a = np.array([ca - invert_T(images[i].cfw)[:3, 3] for i in views_a])
+        dirs_a /= np.linalg.norm(dirs_a, axis=1, keepdims=True)
+        for kb, views_b in tracks.items():
+            if kb == ka:
+                continue
+            for j in views_b:
+                im = images[j]
+                cam = survey.cameras[im.cam].camera
+                P = transform_points(im.cfw, X)
+                uv, ok = cam.project(P)
+                ok &= P[:, 2] > 0
+                b = im.boxes.get(kb)
+                if b is None:
+                    continue
+                inside = ok & (uv[:, 0] >= b[0]) & (uv[:, 0] <= b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] <= b[3])
+                if inside.mean() < opts["cross_min_frac"] or inside.sum() < 10:
+                    continue
+                d = ca - invert_T(im.cfw)[:3, 3]
+                d /= np.linalg.norm(d)
+                cosang = dirs_a @ d
+                order = np.argsort(-cosang)
+                for o in order[: int(opts["cross_views"])]:
+                    i = views_a[o]
+                    if cosang[o] < max_ang or i == j:
+                        continue
+                    pairs.add((i, j, ka, kb) if i < j else (j, i, kb, ka))
+    return sorted(pairs)

@@ -1,0 +1,336 @@
+"""The reconstruction stage: ``reconstruct(workspace)``, the steps in order (features,
+matching, triangulation, bundle adjustment, filtering), and writing ``sparse/`` and
+``clouds/``."""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ReconstructConfig
+from ..errors import VatError
+from ..geometry import camera_model_name, invert_T
+from ..io import atomic_dir, write_cloud_ply, write_json
+from ..mot import read_mot
+from ..survey import Survey, load_survey
+from .bundle import bundle_adjust, resolve_ba_refine
+from .features import ImageData, extract_features
+from .matching import _cross_track_pairs, intra_track_pairs, match_pair
+from .occluders import _filter_occluders, _point_tracks
+from .rig import build_rig_reconstruction
+from .triangulate import build_feature_tracks, triangulate
+
+# Settings that are not (yet) in ReconstructConfig; keyword arguments of reconstruct().
+DEFAULTS = dict(
+    box_margin=0.10,          # track boxes are enlarged by this fraction (each side) for features
+    max_crop_side=2000,       # crops larger than this are downscaled for SIFT (Strecha: 3072 px)
+    max_features=4000,        # strongest SIFT keypoints kept per crop
+    far_offsets=(4, 8),       # extra pairs within a track, in track positions, for baseline
+    cross_views=2,            # views of track A matched against each view of a linked track B
+    cross_min_frac=0.25,      # share of A's projected points inside B's box to link A and B
+    cross_max_angle_deg=35.0,  # viewing directions of two cross-track views must agree
+    tri_max_error_px=2.0,     # RANSAC reprojection threshold of the triangulation
+    ba_loss_scale_px=1.0,     # Cauchy scale
+    max_error_px=3.0,         # points with a larger mean reprojection error after BA are dropped
+    max_depth_m=80.0,         # points farther than this from every observing camera are dropped
+    occluder_filter=True,
+    occluder_rel_tol=0.05,    # a point nearer than its track's dominant face plane by this share of its range is an occluder
+    refine_points_only=True,  # legacy: False = ba_refine "focal,extra" (the BA itself: ReconstructConfig.ba_refine)
+    ba_min_frame_obs=30,      # pose refinement: frames observing fewer points stay constant
+    ba_min_camera_obs=200,    # intrinsics refinement: cameras with fewer observations stay constant
+    ba_max_rotation_change_deg=3.0,  # a refining BA that turns a frame more than this is rejected (flip guard)
+    ba_max_position_change_m=1.0,    # ... or moves a camera centre more than this
+    ref_sensor="c2",
+)
+
+
+def _track_name(key) -> str:
+    return f"{key[0]}:{key[1]}"
+
+
+def load_tracks(survey: Survey, tracks_dir: Path, log=print) -> dict[str, np.ndarray]:
+    """Per camera the MOT rows (frame, id, x, y, w, h, ...) of ``tracks_dir/<cam>.txt``."""
+    tracks_dir = Path(tracks_dir)
+    if not tracks_dir.is_dir():
+        raise VatError(tracks_dir, "tracks folder not found (expected one MOTChallenge file per camera, c0.txt ...)")
+    out = {}
+    for cam in survey.cameras:
+        p = tracks_dir / f"{cam}.txt"
+        if p.is_file():
+            out[cam] = read_mot(p)
+    if not out:
+        raise VatError(tracks_dir, f"no track files for the rig's cameras ({', '.join(f'{c}.txt' for c in survey.cameras)})")
+    return out
+
+
+def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None, log=print, **options) -> dict:
+    """Runs the reconstruction stage on ``workspace`` (see the package docstring).
+
+    in:  workspace with ``survey/`` and ``tracks/`` (or ``tracks_dir``); cfg (thesis
+         defaults); ``options`` override :data:`DEFAULTS` (e.g. ``max_crop_side=1600``).
+    out: ``sparse/`` and ``clouds/`` written atomically; returns a summary dict with
+         ``num_points3D``, ``mean_reprojection_error``, ``timings`` (s per step),
+         ``track_links`` and the paths.
+    """
+    cfg = cfg or ReconstructConfig()
+    opts = dict(DEFAULTS)
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise TypeError(f"reconstruct: unknown option(s) {', '.join(sorted(unknown))}")
+    opts.update(options)
+    ws = Path(workspace)
+    timings = {}
+    t_all = time.perf_counter()
+    survey = load_survey(ws)
+    refine, prior_sigma = resolve_ba_refine(cfg, survey)  # fails before the slow steps on a bad setting
+    tdir = Path(tracks_dir) if tracks_dir is not None else ws / "tracks"
+    mot = load_tracks(survey, tdir, log)
+
+    rec, image_ids, cam_ids = build_rig_reconstruction(survey, opts["ref_sensor"])
+    images = _images_with_boxes(survey, mot, image_ids, log)
+    n_boxes = sum(len(im.boxes) for im in images)
+    log(f"reconstruct: {len(survey.frames)} frames, {len(images)} images, {n_boxes} track boxes "
+        f"from {tdir}")
+
+    # 1. features
+    t0 = time.perf_counter()
+    extract_features(images, survey, opts, log)
+    timings["features"] = time.perf_counter() - t0
+    n_feat = sum(len(im.xy) for im in images)
+    log(f"reconstruct: {n_feat} features in {timings['features']:.1f} s")
+    tracks = _track_views(images)
+
+    # 2. matching and 3. triangulation
+    centres = np.array([invert_T(im.cfw)[:3, 3] for im in images])
+    matches, pts = _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, log)
+    _add_points(rec, images, pts)
+
+    # 4. bundle adjustment (structure only unless cfg.ba_refine says more), then filtering
+    t0 = time.perf_counter()
+    ba_summary = bundle_adjust(rec, opts, log, refine=refine, prior_sigma_m=prior_sigma)
+    timings["bundle_adjustment"] = time.perf_counter() - t0
+    point_tracks, mre = _filter_points(rec, images, centres, opts, log)
+    links, per_track = _track_links(point_tracks)
+
+    # write
+    try:
+        rec.extract_colors_for_all_images(str(survey.root))
+    except Exception:  # colours are cosmetic
+        pass
+    timings["total"] = time.perf_counter() - t_all
+    summary = {
+        "num_images": len(images), "num_tracks": len(tracks), "num_features": n_feat,
+        "num_matches": int(sum(len(m) for m in matches.values())),
+        "num_points3D": int(rec.num_points3D()), "mean_reprojection_error": mre,
+        "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
+        "camera_model": sorted({camera_model_name(rc.camera) for rc in survey.cameras.values()}),
+        "ref_sensor": opts["ref_sensor"] if opts["ref_sensor"] in survey.cameras else next(iter(survey.cameras)),
+        "tracks_dir": str(tdir), "timings": {k: round(v, 3) for k, v in timings.items()},
+        "ba": ba_summary, "config": {**{k: getattr(cfg, k) for k in ("ratio", "frame_window", "epipolar_px", "min_tri_angle_deg",
+                                                                      "ba_refine", "ba_prior_sigma_m")},
+                                     **{k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()}},
+        "points_per_track": {_track_name(k): n for k, n in sorted(per_track.items())},
+    }
+    _write_sparse(ws / "sparse", rec, links, point_tracks, summary)
+    n_clouds = _write_clouds(ws / "clouds", rec, point_tracks)
+    summary["sparse"] = str(ws / "sparse")
+    summary["clouds"] = str(ws / "clouds")
+    summary["track_links"] = links
+    log(f"reconstruct: wrote {ws / 'sparse'} and {ws / 'clouds'} ({n_clouds} track clouds, "
+        f"{sum(1 for l in links if l['cross_camera'])} cross-camera links) in {timings['total']:.1f} s")
+    return summary
+
+
+def _images_with_boxes(survey: Survey, mot: dict, image_ids: dict, log=print) -> list[ImageData]:
+    """Every image of the survey, in frame then camera order, with its pose and the track
+    boxes that fall on it (clipped to the image; boxes under 4 px a side are left out)."""
+    frames_by_index = {f.index: f for f in survey.frames}
+    images: list[ImageData] = []
+    lookup = {}
+    for fr in survey.frames:
+        for c in survey.cameras:
+            if c in fr.images:
+                im = ImageData(image_ids[(fr.index, c)], fr.index, c, survey.image_path(fr, c))
+                im.cfw = survey.cam_from_world(fr, c)
+                im.area = float(survey.cameras[c].camera.width * survey.cameras[c].camera.height)
+                lookup[(fr.index, c)] = len(images)
+                images.append(im)
+    skipped = 0
+    for c, rows in mot.items():
+        cam = survey.cameras[c].camera
+        for r in rows:
+            fi = int(r[0]) - 1
+            key = lookup.get((fi, c))
+            if key is None or fi not in frames_by_index:
+                skipped += 1
+                continue
+            x0, y0 = max(0.0, r[2]), max(0.0, r[3])
+            x1, y1 = min(cam.width - 1.0, r[2] + r[4]), min(cam.height - 1.0, r[3] + r[5])
+            if x1 - x0 < 4 or y1 - y0 < 4:
+                continue
+            images[key].boxes[(c, int(r[1]))] = np.array([x0, y0, x1, y1])
+    if skipped:
+        log(f"reconstruct: {skipped} track boxes name frames or images the survey lacks; ignored")
+    return images
+
+
+def _track_views(images) -> dict:
+    """Track -> the indices (in ``images``) of the views holding its features, in frame order."""
+    tracks = defaultdict(list)
+    for li, im in enumerate(images):
+        for key in im.members:
+            tracks[key].append(li)
+    for key in tracks:
+        tracks[key].sort(key=lambda li: images[li].frame_index)
+    return tracks
+
+
+def _run_matching(pairs, matches, label, images, survey, cfg, opts, matcher, log=print) -> int:
+    """Matches the track views of every pair ``(image a, image b, track a, track b)`` into
+    ``matches`` ({(a, b) with a < b: (M, 2) feature indices}); returns the matches added."""
+    t = time.perf_counter()
+    n = 0
+    for k, (a, b, ka, kb) in enumerate(pairs):
+        m = match_pair(images[a], images[a].members[ka], images[b], images[b].members[kb],
+                       survey, cfg, opts, matcher)
+        if len(m):
+            key = (a, b) if a < b else (b, a)
+            if a > b:
+                m = m[:, ::-1]
+            matches[key] = np.unique(np.concatenate([matches[key], m]), axis=0) if key in matches else m
+            n += len(m)
+        if (k + 1) % 200 == 0:
+            log(f"reconstruct: {label} {k + 1}/{len(pairs)} pairs, {time.perf_counter() - t:.1f} s")
+    return n
+
+
+def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, log=print):
+    """Steps 2 and 3: matches within tracks, a first triangulation, from it the pairs across
+    tracks and cameras and their matches, then the triangulation of all of them.  Adds the
+    steps' times to ``timings``; returns (matches, [(xyz, obs (k, 2)), ...])."""
+    import cv2
+    import pycolmap
+    pc_cameras = {c: rec.camera(cid) for c, cid in cam_ids.items()}
+    rigid = [pycolmap.Rigid3d(im.cfw[:3, :]) for im in images]
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+
+    # 2a. matching within tracks
+    t0 = time.perf_counter()
+    matches: dict[tuple[int, int], np.ndarray] = {}
+    pairs = intra_track_pairs(images, tracks, cfg, opts)
+    n_m = _run_matching(pairs, matches, "matching within tracks", images, survey, cfg, opts, matcher, log)
+    timings["matching"] = time.perf_counter() - t0
+    log(f"reconstruct: {len(pairs)} pairs within {len(tracks)} tracks, {n_m} verified matches")
+
+    # 3a. first triangulation (also what the cross-track pairs are found from)
+    t0 = time.perf_counter()
+    pts = triangulate(images, build_feature_tracks(images, matches), pc_cameras, rigid, centres, cfg, opts, log)
+    timings["triangulation"] = time.perf_counter() - t0
+
+    # 2b. cross-camera (and cross-track) pairs
+    t0 = time.perf_counter()
+    cross = _cross_track_pairs(images, tracks, pts, survey, opts)
+    n_c = _run_matching(cross, matches, "matching across tracks", images, survey, cfg, opts, matcher, log)
+    timings["matching"] += time.perf_counter() - t0
+    log(f"reconstruct: {len(cross)} cross-track pairs, {n_c} verified matches")
+
+    # 3b. triangulate everything
+    t0 = time.perf_counter()
+    comps = build_feature_tracks(images, matches)
+    pts = triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log)
+    timings["triangulation"] += time.perf_counter() - t0
+    log(f"reconstruct: {len(comps)} feature tracks, {len(pts)} points triangulated "
+        f"(min angle {cfg.min_tri_angle_deg:g} deg)")
+    return matches, pts
+
+
+def _add_points(rec, images, pts) -> None:
+    """The keypoints (in COLMAP's pixel convention, +0.5) and triangulated points into ``rec``."""
+    import pycolmap
+    for im in images:
+        rec.image(im.image_id).points2D = pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in im.xy + 0.5])
+    for X, obs in pts:
+        t = pycolmap.Track()
+        for i, f in obs:
+            t.add_element(images[i].image_id, int(f))
+        rec.add_point3D(X, t)
+
+
+def _filter_points(rec, images, centres, opts, log=print):
+    """Drops the points with a large reprojection error, then (``occluder_filter``) the
+    occluders' track assignments; returns ({point3D_id: {track: observations}}, mean
+    reprojection error of what is left, px)."""
+    img_index = {im.image_id: li for li, im in enumerate(images)}
+    rec.update_point_3d_errors()
+    dropped_err = [pid for pid, p in rec.points3D.items() if p.error > opts["max_error_px"]]
+    for pid in dropped_err:
+        rec.delete_point3D(pid)
+    point_tracks = _point_tracks(rec, images, img_index)
+    dropped_occ = 0
+    if opts["occluder_filter"]:
+        dropped_occ = _filter_occluders(rec, images, img_index, centres, point_tracks, opts["occluder_rel_tol"])
+        point_tracks = _point_tracks(rec, images, img_index)
+    rec.update_point_3d_errors()
+    mre = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
+    log(f"reconstruct: {rec.num_points3D()} points after BA ({len(dropped_err)} dropped for error > "
+        f"{opts['max_error_px']:g} px, {dropped_occ} track assignments dropped as occluders), "
+        f"mean reprojection error {mre:.3f} px")
+    return point_tracks, mre
+
+
+def _track_links(point_tracks):
+    """Which tracks share points: (links, most shared first, as written to
+    ``track_links.json``; {track: points})."""
+    shared = defaultdict(int)
+    per_track = defaultdict(int)
+    for pid, tr in point_tracks.items():
+        ks = sorted(tr)
+        for k in ks:
+            per_track[k] += 1
+        for a in range(len(ks)):
+            for b in range(a + 1, len(ks)):
+                shared[(ks[a], ks[b])] += 1
+    links = [{"a": _track_name(a), "b": _track_name(b), "shared_points": n,
+              "cross_camera": a[0] != b[0]} for (a, b), n in sorted(shared.items(), key=lambda kv: -kv[1])]
+    return links, per_track
+
+
+def _write_sparse(path, rec, links, point_tracks, summary) -> None:
+    """``sparse/``: the COLMAP model, ``track_links.json``, ``point_tracks.json`` and
+    ``summary.json``, atomically."""
+    with atomic_dir(path) as tmp:
+        rec.write(str(tmp))
+        write_json(tmp / "track_links.json", {"links": links, "points_per_track": summary["points_per_track"]})
+        write_json(tmp / "point_tracks.json", {str(pid): sorted([_track_name(k), n] for k, n in tr.items())
+                                               for pid, tr in sorted(point_tracks.items())}, indent=None)
+        write_json(tmp / "summary.json", summary)
+
+
+def _write_clouds(path, rec, point_tracks) -> int:
+    """``clouds/``: one PLY per track, ``all.ply`` and ``index.json``, atomically; returns
+    the number of track clouds."""
+    with atomic_dir(path) as tmp:
+        index = {}
+        by_track = defaultdict(list)
+        for pid, tr in point_tracks.items():
+            for k in tr:
+                by_track[k].append(pid)
+
+        def arrays(pids):
+            pids = sorted(pids)
+            P = [rec.point3D(p) for p in pids]
+            xyz = np.array([p.xyz for p in P]).reshape(-1, 3)
+            rgb = np.array([p.color for p in P], dtype=np.uint8).reshape(-1, 3)
+            err = np.array([p.error for p in P], dtype=float)
+            ntr = np.array([len(point_tracks[p]) for p in pids], dtype=int)
+            return xyz, rgb, np.array(pids, dtype=int), err, ntr
+
+        for k, pids in sorted(by_track.items()):
+            name = f"{k[0]}_{k[1]}.ply"
+            write_cloud_ply(tmp / name, *arrays(pids))
+            index[_track_name(k)] = {"file": name, "camera": k[0], "track_id": k[1], "points": len(pids)}
+        write_cloud_ply(tmp / "all.ply", *arrays(list(point_tracks)))
+        write_json(tmp / "index.json", {"tracks": index, "all": "all.ply"})
+    return len(by_track)
