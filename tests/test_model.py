@@ -367,3 +367,13 @@ def test_box_views_cost_is_the_mean_one_minus_iou_over_the_views():
     expect = np.mean([1.0 if (pb := _projected_box(ob, corners)) is None else 1.0 - iou(pb, ob.box) for ob in obs])
     assert _BoxViews(obs).cost(corners) == pytest.approx(expect, abs=1e-9)
     assert _BoxViews([]).cost(corners) == 0.0
+
+
+def test_the_model_reaches_bound_the_largest_container():
+    """The culling radii must exceed what two of the largest ISO 668 containers can span."""
+    from vat.iso6346 import SIZE_CLASSES
+    from vat.model.cuboid import AVOID_REACH_M, GROUP_REACH_M, OVERLAP_REACH_M, REFIT_REACH_M
+    half_diagonal = max(np.hypot(L, W) / 2 for L, W, H in SIZE_CLASSES.values())
+    assert OVERLAP_REACH_M > 2 * half_diagonal
+    assert GROUP_REACH_M > OVERLAP_REACH_M and AVOID_REACH_M > OVERLAP_REACH_M + half_diagonal
+    assert REFIT_REACH_M >= 2 * OVERLAP_REACH_M

@@ -130,7 +130,7 @@ def test_presets():
     assert (sort.max_age, sort.min_hits, sort.iou_min) == (1, 3, 0.3)
     cfg = TrackConfig(max_age=5)
     assert resolve_preset(cfg) is cfg
-    with pytest.raises(VatError, match="unknown tracking preset"):
+    with pytest.raises(VatError, match="preset not found"):
         resolve_preset("deepsort")
 
 

@@ -60,10 +60,8 @@ def lengthen(src: Path, dst: Path, times: int) -> None:
 
 
 def run_stage(ws: Path, stage: str) -> tuple[float, float]:
-    code = ("import sys, resource; from vat.pipeline import STAGES, stage_function; from vat.config import Config;"
-            f"s = next(s for s in STAGES if s.name == {stage!r}); fn = stage_function(s); cfg = Config();"
-            f"fn({str(ws)!r}, getattr(cfg, s.config_section), log=lambda *a: None) if s.config_section "
-            f"else fn({str(ws)!r}, log=lambda *a: None);"
+    code = ("import resource; from vat.pipeline import run_stage;"
+            f"run_stage({str(ws)!r}, {stage!r}, log=lambda *a: None);"
             "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
@@ -80,7 +78,7 @@ def main():
     ap.add_argument("--copy-to", default="/tmp/vat-bench")
     ap.add_argument("--repeat-frames", type=int, default=1)
     args = ap.parse_args()
-    from vat.pipeline import STAGES, stage_function
+    from vat.pipeline import PIPELINE, STAGE_BY_NAME, stage_function
     from vat.survey import load_survey
     src = Path(args.workspace)
     dst = Path(args.copy_to)
@@ -99,7 +97,7 @@ def main():
     print(f"bench: {dst}: {len(survey.frames)} frames, {n} images")
     total = 0.0
     rows = []
-    for st in STAGES:
+    for st in (STAGE_BY_NAME[name] for name in PIPELINE):
         if stage_function(st) is None:
             print(f"  {st.name:<12} not available")
             continue

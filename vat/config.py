@@ -91,6 +91,55 @@ class ReconstructConfig:
     ba_prior_sigma_m: float = 0.05
     """Standard deviation (m, per axis) of the survey positions as priors when ``ba_refine``
     frees positions or poses (rig.yaml's ``pose_sigma_m`` replaces it where it is given)."""
+    box_margin: float = 0.10
+    """Track boxes are enlarged by this fraction on each side before SIFT, so features on a
+    container's edges survive a box a few pixels short (as ``identify.box_margin``)."""
+    max_crop_side: int = 2000
+    """Crops larger than this (px) are downscaled for SIFT; 2000 keeps the Strecha sets'
+    3072 px images within SIFT's useful octaves (docs/reconstruction.md)."""
+    max_features: int = 4000
+    """Strongest SIFT keypoints kept per crop (COLMAP's SiftExtraction default is 8192 per
+    whole image; a crop is a fraction of one)."""
+    far_offsets: list = field(default_factory=lambda: [4, 8])
+    """Extra pairs within a track, in track positions beyond ``frame_window``: wider
+    baselines for the 1:30 rule (0.40 m for a point 12 m away, thesis 3.4)."""
+    cross_views: int = 2
+    """Views of track A matched against each view of a linked track B (another camera's or a
+    re-found track of the same container)."""
+    cross_min_frac: float = 0.25
+    """Share of A's triangulated points that must project inside B's box to link A and B."""
+    cross_max_angle_deg: float = 35.0
+    """Viewing directions of two cross-track views must agree within this angle (SIFT's
+    affine tolerance is about 30-40 degrees, Lowe 2004)."""
+    tri_max_error_px: float = 2.0
+    """RANSAC reprojection threshold of the triangulation (COLMAP's default is 2 px)."""
+    ba_loss_scale_px: float = 1.0
+    """Scale of the Cauchy loss in bundle adjustment (COLMAP's default loss scale, 1 px)."""
+    max_error_px: float = 3.0
+    """Points whose mean reprojection error after bundle adjustment is larger are dropped
+    (the thesis' homography filter's 3 px)."""
+    max_depth_m: float = 80.0
+    """Points farther than this from every camera that sees them are dropped: at 80 m a
+    container is 25 px long in a ring camera, past what the tracks hold."""
+    occluder_filter: bool = True
+    """Drop a point's assignment to a track when it lies clearly in front of that track's
+    container face (a car before it, thesis' DM failure; docs/reconstruction.md)."""
+    occluder_rel_tol: float = 0.05
+    """A point nearer than its track's dominant face by this share of its range counts as an
+    occluder (5 %: twice the spread of a face's points measured on the simulated surveys)."""
+    ba_min_frame_obs: int = 30
+    """Pose refinement: frames observing fewer points stay constant (a pose from fewer is
+    not better than the robot's odometry)."""
+    ba_min_camera_obs: int = 200
+    """Intrinsics refinement: cameras with fewer observations stay constant."""
+    ba_max_rotation_change_deg: float = 3.0
+    """A refining bundle adjustment that turns a frame more than this is rejected (the roll
+    flip about a straight route, DESIGN: pose-prior BA was seen to flip the scene)."""
+    ba_max_position_change_m: float = 1.0
+    """... or that moves a camera centre more than this (20 times ``ba_prior_sigma_m``)."""
+    ref_sensor: str = "c2"
+    """The rig's reference camera in the COLMAP model (the forward camera; the first camera
+    when the rig has no c2)."""
 
 
 @dataclass
@@ -147,6 +196,8 @@ def _apply(section_obj, section_name: str, values: dict, where: str):
         try:
             if typ is bool and isinstance(val, str):
                 val = val.lower() in ("1", "true", "yes", "on")
+            if typ is list and not isinstance(val, (list, tuple)):
+                raise TypeError
             setattr(section_obj, key, typ(val))
         except (TypeError, ValueError):
             raise VatError(where, f"setting '{section_name}.{key}' must be {typ.__name__}, got {val!r}") from None

@@ -12,11 +12,10 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import time
-from pathlib import Path
 
 from .config import Config
 from .survey import load_survey
-from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, locked,  # noqa: F401
+from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, locked,  # noqa: F401 (STAGES: for tools)
                         read_stamp, stage_stamp, why_stale, workspace, write_stamp)
 
 

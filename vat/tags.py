@@ -27,7 +27,6 @@ Conventions, the same for both backends:
 from __future__ import annotations
 
 import threading
-from pathlib import Path
 
 import cv2
 import numpy as np

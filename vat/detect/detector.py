@@ -29,7 +29,6 @@ A missing, unreadable or wrong-shaped model is a :class:`vat.errors.VatError` na
 from __future__ import annotations
 
 import ast
-import time
 from pathlib import Path
 
 import cv2

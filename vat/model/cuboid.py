@@ -19,6 +19,21 @@ SLIDE_STEP_M = 0.25  # m: the slide along a face in fit_cuboid, finer than the r
 OVERLAP_TOLERANCE = 0.05
 AVOID_WEIGHT = 10.0
 
+# Reaches: how far apart two models may stand and still interact.  They are culling radii
+# bounded by the largest ISO 668 container (40 ft: 12.19 x 2.44 m, half diagonal 6.22 m),
+# not settings: any value above the bound gives the same models (tests/test_model.py
+# checks the bound), a smaller one would miss overlaps.
+OVERLAP_REACH_M = 13.0
+"""Footprints whose centres lie farther apart cannot overlap (2 x 6.22 m = 12.44 m)."""
+GROUP_REACH_M = 15.0
+"""Track fits compared for grouping: OVERLAP_REACH_M and 2 m for a fit's own error."""
+AVOID_REACH_M = 20.0
+"""Footprints a fit must keep clear of: OVERLAP_REACH_M around the fit plus the ~7 m its
+candidates may slide from the points' centre (a 40 ft face seen at one end)."""
+REFIT_REACH_M = 2 * OVERLAP_REACH_M
+"""_separate keeps a model's refit unless another moved this close: the overlap reach of
+the moved model's old and new place, and as much again for where the refit may go."""
+
 
 def estimate_yaw(xy: np.ndarray, bin_m: float = 0.05) -> float:
     """The yaw (radians, modulo 90 degrees) that lines the points up into walls: the angle
@@ -183,8 +198,8 @@ def interpenetration(fp: np.ndarray, others: list) -> float:
     a = polygon_area(fp)
     out = 0.0
     for o in others:
-        if np.linalg.norm(fp.mean(axis=0) - o.mean(axis=0)) > 13.0:
-            continue  # farther apart than two 40 ft containers' half lengths
+        if np.linalg.norm(fp.mean(axis=0) - o.mean(axis=0)) > OVERLAP_REACH_M:
+            continue
         share = convex_overlap_area(fp, o) / max(min(a, polygon_area(o)), 1e-9)
         out += max(0.0, share - OVERLAP_TOLERANCE)
     return out
@@ -220,7 +235,7 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
         return float(np.mean(d)) / 0.1
 
     mid = xyz[:, :2].mean(axis=0)
-    avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < 20.0]
+    avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < AVOID_REACH_M]
 
     def penalty(centre, yaw, size):
         if not avoid:

@@ -9,7 +9,7 @@ import numpy as np
 from ..geometry import convex_overlap_area
 from ..unionfind import UnionFind
 from .clouds import TrackCloud
-from .cuboid import AVOID_WEIGHT, Cuboid, interpenetration
+from .cuboid import AVOID_WEIGHT, GROUP_REACH_M, REFIT_REACH_M, Cuboid, interpenetration
 
 MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's whole scale found no other place
 # A container's walls rise to its roof, 2.59 m, and a camera on the ground sees their top
@@ -98,7 +98,7 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     pairs = []
     for a, i in enumerate(fitted):
         for j in fitted[a + 1:]:
-            if np.linalg.norm(fits[i].centre[:2] - fits[j].centre[:2]) > 15:
+            if np.linalg.norm(fits[i].centre[:2] - fits[j].centre[:2]) > GROUP_REACH_M:
                 continue
             iou = _footprint_iou(fits[i], fits[j])
             if iou > overlap:
@@ -196,9 +196,8 @@ def _separate(fitted, fit_group):
     refits that lower fit cost plus overlap penalty): of two overlapping models, the one
     whose evidence pins it less gives way.  This is what turns a door end fitted as a long
     side, lying across its neighbours in a tight row, back to stand between them.  A
-    model's refit is kept from round to round unless a model moved within 26 m of it: the
-    overlap test ignores footprints whose centres are 13 m apart (two 40 ft half lengths),
-    and a refit's candidates stay within about as much of where the model stood."""
+    model's refit is kept from round to round unless a model moved within REFIT_REACH_M
+    of it (cuboid.py says why that reach suffices)."""
     cache: dict[int, tuple | None] = {}  # model index -> (rise, refit) or None (no move)
 
     def candidate(k):
@@ -228,6 +227,6 @@ def _separate(fitted, fit_group):
         fitted[k] = cache[k][1]
         moved = (old, fitted[k][1].centre[:2])
         for m in list(cache):
-            if m == k or min(np.linalg.norm(fitted[m][1].centre[:2] - c) for c in moved) < 26.0:
+            if m == k or min(np.linalg.norm(fitted[m][1].centre[:2] - c) for c in moved) < REFIT_REACH_M:
                 del cache[m]
     return fitted

@@ -104,14 +104,11 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
     the points within ``max_error_px`` grows by more than 20 %, more points than before
     (plus 1 %) exceed it (intrinsics that diverged), it turned a frame by more than
     ``ba_max_rotation_change_deg`` or moved a camera centre by more than
-    ``ba_max_position_change_m`` (e.g. the roll flip about a straight route).  The legacy
-    option ``refine_points_only=False`` means ``refine="focal,extra"``."""
+    ``ba_max_position_change_m`` (e.g. the roll flip about a straight route)."""
     import pycolmap
     if rec.num_points3D() == 0:
         return {"skipped": True}
     free = parse_ba_refine(refine)
-    if not free and not opts.get("refine_points_only", True):
-        free = {"focal", "extra"}
     rec.update_point_3d_errors()
     before = rec.compute_mean_reprojection_error()
 

@@ -22,28 +22,14 @@ from .occluders import _filter_occluders, _point_tracks
 from .rig import build_rig_reconstruction
 from .triangulate import build_feature_tracks, triangulate
 
-# Settings that are not (yet) in ReconstructConfig; keyword arguments of reconstruct().
-DEFAULTS = dict(
-    box_margin=0.10,          # track boxes are enlarged by this fraction (each side) for features
-    max_crop_side=2000,       # crops larger than this are downscaled for SIFT (Strecha: 3072 px)
-    max_features=4000,        # strongest SIFT keypoints kept per crop
-    far_offsets=(4, 8),       # extra pairs within a track, in track positions, for baseline
-    cross_views=2,            # views of track A matched against each view of a linked track B
-    cross_min_frac=0.25,      # share of A's projected points inside B's box to link A and B
-    cross_max_angle_deg=35.0,  # viewing directions of two cross-track views must agree
-    tri_max_error_px=2.0,     # RANSAC reprojection threshold of the triangulation
-    ba_loss_scale_px=1.0,     # Cauchy scale
-    max_error_px=3.0,         # points with a larger mean reprojection error after BA are dropped
-    max_depth_m=80.0,         # points farther than this from every observing camera are dropped
-    occluder_filter=True,
-    occluder_rel_tol=0.05,    # a point nearer than its track's dominant face plane by this share of its range is an occluder
-    refine_points_only=True,  # legacy: False = ba_refine "focal,extra" (the BA itself: ReconstructConfig.ba_refine)
-    ba_min_frame_obs=30,      # pose refinement: frames observing fewer points stay constant
-    ba_min_camera_obs=200,    # intrinsics refinement: cameras with fewer observations stay constant
-    ba_max_rotation_change_deg=3.0,  # a refining BA that turns a frame more than this is rejected (flip guard)
-    ba_max_position_change_m=1.0,    # ... or moves a camera centre more than this
-    ref_sensor="c2",
-)
+OPTIONS = ("box_margin", "max_crop_side", "max_features", "far_offsets", "cross_views", "cross_min_frac",
+           "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px", "max_error_px", "max_depth_m",
+           "occluder_filter", "occluder_rel_tol", "ba_min_frame_obs", "ba_min_camera_obs",
+           "ba_max_rotation_change_deg", "ba_max_position_change_m", "ref_sensor")
+"""The ReconstructConfig fields the steps read from the ``opts`` dict (beside the thesis'
+``ratio``, ``frame_window``, ``epipolar_px``, ``min_tri_angle_deg`` and the BA choice)."""
+DEFAULTS = {k: getattr(ReconstructConfig(), k) for k in OPTIONS}
+"""Their defaults (``configs/default.yaml``'s reconstruct section says what each means)."""
 
 
 def _track_name(key) -> str:
@@ -69,17 +55,17 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     """Runs the reconstruction stage on ``workspace`` (see the package docstring).
 
     in:  workspace with ``survey/`` and ``tracks/`` (or ``tracks_dir``); cfg (thesis
-         defaults); ``options`` override :data:`DEFAULTS` (e.g. ``max_crop_side=1600``).
+         defaults); ``options`` override single ReconstructConfig fields (e.g.
+         ``max_crop_side=1600``; benchmarks use it).
     out: ``sparse/`` and ``clouds/`` written atomically; returns a summary dict with
          ``num_points3D``, ``mean_reprojection_error``, ``timings`` (s per step),
          ``track_links`` and the paths.
     """
     cfg = cfg or ReconstructConfig()
-    opts = dict(DEFAULTS)
-    unknown = set(options) - set(DEFAULTS)
+    unknown = set(options) - set(OPTIONS)
     if unknown:
         raise TypeError(f"reconstruct: unknown option(s) {', '.join(sorted(unknown))}")
-    opts.update(options)
+    opts = {k: options.get(k, getattr(cfg, k)) for k in OPTIONS}
     ws = Path(workspace)
     timings = {}
     t_all = time.perf_counter()

@@ -26,12 +26,12 @@ from .ego import (CAMERA_HEIGHT_PRIOR_M, CONTAINER_HEIGHT_M, EDGE_SAMPLES, LOST_
                   EgoSortTracker, box_outline, box_plane, lift_boxes, lift_pixels, outline_box, warp_boxes,
                   warp_pixels)
 from .importers import import_tracks
-from .sort import (PRESETS, BoxTransform, IdAllocator, KalmanBoxTrack, SortTracker, iou_matrix, resolve_preset,
+from .sort import (BoxTransform, IdAllocator, KalmanBoxTrack, SortTracker, iou_matrix, resolve_preset,
                    track_mot, track_mot_file, xywh_to_xyxy, xyxy_to_xywh)
 from .stage import MAX_DT, TRACKERS, frame_steps, load_detections, track_workspace
 
 __all__ = ["CAMERA_HEIGHT_PRIOR_M", "CONTAINER_HEIGHT_M", "EDGE_SAMPLES", "LOST_FRAMES", "MAX_DT", "MIN_IN_VIEW",
-           "OUTLINE_HISTORY", "PRESETS", "TRACKERS", "BoxTransform", "EgoSortTracker", "IdAllocator",
+           "OUTLINE_HISTORY", "TRACKERS", "BoxTransform", "EgoSortTracker", "IdAllocator",
            "KalmanBoxTrack", "SortTracker", "box_outline", "box_plane", "frame_steps", "import_tracks", "iou_matrix",
            "lift_boxes", "lift_pixels", "load_detections", "outline_box", "resolve_preset", "track_mot",
            "track_mot_file", "track_workspace", "warp_boxes", "warp_pixels", "xywh_to_xyxy", "xyxy_to_xywh"]

@@ -35,17 +35,10 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from ..config import TrackConfig
-from ..errors import VatError
 from ..mot import read_mot, write_mot
 
 BoxTransform = Callable[[np.ndarray], np.ndarray]
 """Maps the predicted boxes (T, 4) ``x1, y1, x2, y2`` px of this frame to moved boxes (T, 4)."""
-
-PRESETS = {
-    "sort": TrackConfig(tracker="sort", iou_min=0.3, min_hits=3, max_age=1),
-}
-"""Named parameter sets: ``sort`` is the paper's (max_age 1, min_hits 3, IoU 0.3)."""
-
 
 class IdAllocator:
     """Hands out track IDs 1, 2, 3, ... (MOTChallenge IDs are positive).
@@ -333,15 +326,15 @@ class SortTracker:
 
 
 def resolve_preset(preset: str | TrackConfig | None) -> TrackConfig:
-    """``"sort"`` -> the paper's parameters; a TrackConfig -> itself; None -> the thesis
-    defaults (``TrackConfig()``: IoU 0.3, min_hits 3, max_age 3)."""
+    """A preset's name (a YAML file in ``configs/``: ``"sort"`` is the paper's parameters) ->
+    its track section; a TrackConfig -> itself; None -> the thesis defaults
+    (``TrackConfig()``: IoU 0.3, min_hits 3, max_age 3)."""
     if preset is None:
         return TrackConfig()
     if isinstance(preset, TrackConfig):
         return preset
-    if isinstance(preset, str) and preset in PRESETS:
-        return PRESETS[preset]
-    raise VatError("--preset", f"unknown tracking preset {preset!r} (known: {', '.join(PRESETS)})")
+    from ..config import load_config
+    return load_config(preset).track
 
 
 def track_mot(dets: np.ndarray, preset: str | TrackConfig | None = None,
