@@ -43,7 +43,14 @@ def _run_stage(args, name: str, cfg=None, tracks_dir=None):
 
 def cmd_simulate(args):
     from .config import scene_path
-    from .simulate import simulate
+    from .simulate import simulate, simulate_random
+    if args.random is not None:
+        if args.workspace is not None:
+            raise VatError("vat simulate", "with --random SEED give only the WORKSPACE (the scene is drawn from the seed)")
+        simulate_random(args.random, args.scene, overwrite=args.overwrite, workers=args.workers, log=_log)
+        return
+    if args.workspace is None:
+        raise VatError("vat simulate", "give SCENE.yaml and WORKSPACE (or --random SEED WORKSPACE)")
     simulate(scene_path(args.scene), args.workspace, overwrite=args.overwrite, workers=args.workers, log=_log)
 
 
@@ -222,10 +229,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     s = sub.add_parser("simulate", parents=[common], help="render a simulated survey with exact ground truth",
-                       description="Render SCENE.yaml into WORKSPACE/survey (the survey format) and WORKSPACE/truth.")
+                       description="Render SCENE.yaml into WORKSPACE/survey (the survey format) and WORKSPACE/truth; "
+                                   "`vat simulate --random SEED WORKSPACE` renders a randomised yard drawn from SEED "
+                                   "(its scene is written to WORKSPACE/truth/scene.yaml).")
     s.add_argument("scene", help="scene YAML, or a bundled scene's name (thesis_sunny, thesis_overcast, "
-                                 "thesis_sunny_week2, yard_rows, tiny)")
-    s.add_argument("workspace")
+                                 "thesis_sunny_week2, yard_rows, tiny); with --random: the WORKSPACE")
+    s.add_argument("workspace", nargs="?")
+    s.add_argument("--random", type=int, metavar="SEED", default=None,
+                   help="render a randomised yard drawn from SEED instead of a scene file")
     s.add_argument("--overwrite", action="store_true", help="replace an existing survey")
     s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
     s.set_defaults(func=cmd_simulate)

@@ -9,7 +9,8 @@ Writes ``WORKSPACE/survey/`` (the same format a real Spot survey is written in, 
                        (the thesis' VOC rule), with its visible fraction and track id
 * ``mot/cN.txt``       per-camera MOTChallenge ground-truth tracks, one identity per container
 * ``rig.yaml``, ``frames.csv``  the exact rig and poses (the survey's may carry noise)
-* ``scene.yaml``       the scene the survey was made from
+* ``scene.yaml``       the scene the survey was made from (for ``--random SEED``: the drawn
+                       scene, which ``vat simulate truth/scene.yaml WS2`` renders again)
 """
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ from ..io import write_json
 from ..survey import CAMERA_NAMES, Frame, image_id, write_frames, write_rig
 from .render import Box, Tag, World, lighting_for, render
 from .route import capture_times, noisy_poses, noisy_rig, plan_trajectory, spot_cam_rig
-from .scene import Scene, load_scene
+from .random_yard import random_scene, write_scene_yaml
+from .scene import Scene, load_scene, parse_scene
 from .textures import backdrop, container_textures, generic_texture, ground_textures, tag_bitmap
 
 MIN_VISIBLE_FRACTION = 0.20  # thesis / PASCAL VOC: label only if at least 20 % is visible
@@ -53,7 +55,7 @@ def build_world(scene: Scene) -> World:
             face = FACE_OF[c.tag.face]
             width = L if face in ("+y", "-y") else W
             tags.append(Tag(face, width / 2 + c.tag.offset, H - c.tag.height, c.tag.size, tag_bitmap(c.tag.id)))
-        boxes.append(Box(c.center, 0.0, (L, W, H), c.yaw, tex, tex["+z"], owner=k, specular=0.6, tags=tags))
+        boxes.append(Box(c.center, c.z0, (L, W, H), c.yaw, tex, tex["+z"], owner=k, specular=0.6, tags=tags))
     for o in scene.occluders:
         if o.type == "car":
             paint = generic_texture(o.color, rng, "paint")
@@ -139,15 +141,18 @@ def _truncation(world: World, camera, rays_ext, T_vision_camera):
     return out
 
 
-def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None = None, log=print) -> dict:
-    """Render the scene's survey into ``workspace``; returns a summary dict."""
-    scene = load_scene(scene_path)
+def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None = None, log=print,
+             scene_doc: dict | None = None) -> dict:
+    """Render the scene's survey into ``workspace``; returns a summary dict.  ``scene_doc``
+    (a scene as a mapping, e.g. a random yard) is rendered instead of the file
+    ``scene_path`` and written to ``truth/scene.yaml``; ``scene_path`` then only names it."""
+    scene = load_scene(scene_path) if scene_doc is None else parse_scene(scene_doc, str(scene_path))
     workspace = Path(workspace)
     if (workspace / "survey").exists() and not overwrite:
         raise VatError(workspace / "survey", "already exists (use --overwrite to replace it)")
     t0 = time.time()
     rng = np.random.default_rng(scene.seed)
-    rig = spot_cam_rig(scene.image_scale)
+    rig = spot_cam_rig(scene.image_scale, scene.intrinsics)
     traj = plan_trajectory(scene.route, scene.speed, scene.yaw_rate)
     times = capture_times(traj.duration, scene.fps, scene.drop_prob, rng)
     # The yard is drawn in its own frame; the survey (poses and truth) is written in the
@@ -214,7 +219,7 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
     write_frames(tmp / "survey" / "frames.csv", frames)
     write_rig(tmp / "truth" / "rig.yaml", rig)
     write_frames(tmp / "truth" / "frames.csv", frames_true)
-    _write_truth(tmp / "truth", scene, rig, frames_true, results, scene_path, T_vision_yard)
+    _write_truth(tmp / "truth", scene, rig, frames_true, results, scene_path, T_vision_yard, scene_doc)
 
     for sub in ("survey", "truth"):
         dst = workspace / sub
@@ -226,6 +231,17 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
     log(f"simulate: wrote {workspace}/survey and {workspace}/truth in {dt:.1f} s "
         f"({dt / max(len(tasks), 1):.2f} s per image)")
     return {"frames": len(frames), "images": len(tasks), "seconds": dt}
+
+
+def simulate_random(seed: int, workspace, overwrite: bool = False, workers: int | None = None, log=print,
+                    **draw) -> dict:
+    """``vat simulate --random SEED WORKSPACE``: draw a whole yard from ``seed``
+    (:func:`vat.simulate.random_yard.random_scene`; ``draw`` passes its options) and render
+    it; the drawn scene is written to ``truth/scene.yaml``."""
+    doc = random_scene(seed, **draw)
+    log(f"simulate: random yard {doc['name']}: {len(doc['containers'])} containers, {doc['weather']}, "
+        f"image_scale {doc['image_scale']:.4g}")
+    return simulate(f"random:{seed}", workspace, overwrite=overwrite, workers=workers, log=log, scene_doc=doc)
 
 
 def _progress(log, done, total, t0):
@@ -251,7 +267,7 @@ def view_truncation(world: World, camera, T_vision_camera) -> dict:
     return _truncation(world, camera, _extended_rays(camera), T_vision_camera)
 
 
-def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path, T_vision_yard=None):
+def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path, T_vision_yard=None, scene_doc=None):
     T_vy = np.eye(4) if T_vision_yard is None else T_vision_yard
     yaw_off = float(np.arctan2(T_vy[1, 0], T_vy[0, 0]))
 
@@ -262,13 +278,13 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path, T_vi
     tags = []
     for k, c in enumerate(scene.containers):
         L, W, H = c.size
-        ctr = to_vision([c.center[0], c.center[1], 0.0])
+        ctr = to_vision([c.center[0], c.center[1], c.z0])
         yaw = c.yaw + yaw_off
         corners = box_corners(ctr, (L, W, H), yaw)
         containers.append({
             "id": c.id, "index": k + 1, "color": [int(v) for v in c.color], "code": c.code,
             "tag_id": c.tag.id if c.tag else None, "size_class": c.size_class, "size": [L, W, H],
-            "center": [float(ctr[0]), float(ctr[1]), H / 2], "yaw_deg": float(np.degrees(yaw)),
+            "center": [float(ctr[0]), float(ctr[1]), c.z0 + H / 2], "yaw_deg": float(np.degrees(yaw)),
             "corners": corners.round(4).tolist(),
             "footprint": footprint(ctr[:2], L, W, yaw).round(4).tolist()})
         if c.tag:
@@ -281,7 +297,10 @@ def _write_truth(dst: Path, scene: Scene, rig, frames, results, scene_path, T_vi
         "note": "true changes from the base scene, positions in the yard frame; vision_frame is where this "
                 "survey's vision frame lies in the yard",
         "vision_frame": {"x": vx, "y": vy, "yaw_deg": float(np.degrees(vyaw))}, "changes": scene.changes})
-    shutil.copyfile(scene_path, dst / "scene.yaml")
+    if scene_doc is None:
+        shutil.copyfile(scene_path, dst / "scene.yaml")
+    else:
+        write_scene_yaml(dst / "scene.yaml", scene_doc)
 
     # COCO boxes and MOT tracks.
     by_key = {(fi, cam): (stats, trunc) for fi, cam, stats, trunc in results}
@@ -329,7 +348,7 @@ def _tag_truth(c, T_vision_yard=None) -> dict:
     centre_local = outward * half + right * c.tag.offset + np.array([0, 0, c.tag.height])
     R_local = np.stack([right, down, -outward], axis=1)
     T_vision_container = (np.eye(4) if T_vision_yard is None else T_vision_yard) @ \
-        make_T(rot_z(c.yaw), [c.center[0], c.center[1], 0.0])
+        make_T(rot_z(c.yaw), [c.center[0], c.center[1], c.z0])
     T_vision_tag = T_vision_container @ make_T(R_local, centre_local)
     s = c.tag.size / 2
     corners_tag = np.array([[-s, s, 0], [s, s, 0], [s, -s, 0], [-s, -s, 0]])

@@ -33,11 +33,13 @@ def camera_yaw(name: str) -> float:
     return np.radians((2 - CAMERA_NAMES.index(name)) * 72.0)
 
 
-def spot_cam_rig(scale: float = 1.0) -> dict[str, RigCamera]:
-    """The five-camera ring rig, images of 1920x1080 times ``scale``."""
+def spot_cam_rig(scale: float = 1.0, intrinsics: dict | None = None) -> dict[str, RigCamera]:
+    """The five-camera ring rig, images of 1920x1080 times ``scale``; ``intrinsics``
+    (camera -> (fx, fy, cx, cy, k1..k4) at 1920x1080) replaces the Spot CAM+ values of the
+    cameras it names."""
     rig = {}
     for name in CAMERA_NAMES:
-        cam = FisheyeCamera(1920, 1080, *_SPOT_INTRINSICS[name])
+        cam = FisheyeCamera(1920, 1080, *(intrinsics or {}).get(name, _SPOT_INTRINSICS[name]))
         if scale != 1.0:
             cam = cam.scaled(scale)
         yaw = camera_yaw(name)

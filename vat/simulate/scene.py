@@ -7,7 +7,10 @@
     weather: sunny              # sunny | overcast | rain
     ground: asphalt             # asphalt | concrete
     sun: {azimuth_deg: 210, elevation_deg: 38}      # optional; vision frame, azimuth from +x
-    image_scale: 1.0            # 1.0 = 1920x1080; tests use smaller
+    image_scale: 1.0            # 1.0 = 1920x1080 (0.5 = 960x540, 0.6667 = 1280x720); tests use smaller
+    cameras:                    # optional: other ring-camera intrinsics, per camera, at 1920x1080
+      c0: [fx, fy, cx, cy, k1, k2, k3, k4]   # (scaled by image_scale); cameras left out keep
+                                # the Spot CAM+ values (vat.simulate.route)
     capture: {fps: 1.7, drop_prob: 0.1, image_drop_prob: 0.0}
     robot: {speed: 0.8, yaw_rate_deg: 30}
     route: [[0, 0], [26, 0], [26, -8]]             # waypoints (m); turns in place at each
@@ -27,6 +30,20 @@
         yaw_deg: 0              # direction of the long axis
         code: MSKU1234565       # ISO 6346, check digit required (or 10 characters, completed)
         tag: {id: 1, face: right, height: 1.4, offset: 0.0}   # face: left|right|door|front
+        # The look (optional; the defaults are the bundled scenes' look):
+        walls: corrugated       # corrugated | plain (flat panels, frame rails only)
+        dirt: 1.0               # weathering: 0 clean .. 3 heavy (fading, streaks, rust, scratches)
+        markings:
+          size_code: true       # the size-type code under the owner code: true (22G1, 42G1,
+                                # 45G1 by size), false (none painted) or a code ("22R1")
+          position: door_top    # the side code: door_top | front_top | centre_top | door_middle
+          font: duplex          # simplex | duplex | complex | triplex | italic (Hershey fonts)
+          height: 0.28          # m, the side code's letter height (door code: 0.13/0.28 of it)
+          door_code: true       # the code on the right door as well
+          owner_mark: true      # the large "XXX LINES" mark mid-side
+      - id: B1S
+        on: B1                  # a stack: stands on B1's roof (centre and yaw default to B1's)
+        size: 20ft
     occluders:
       - {type: car, center: [9, -3.8], yaw_deg: 0, color: silver}
       - {type: pallet, center: [...]}      # car | pallet | scaffolding | box
@@ -40,11 +57,15 @@ A scene override (the same yard later: ``vat simulate week2.yaml WS``)::
     add: [{id: N1, size: 20ft, color: green, center: [14.0, -7.0], code: ...}]
     route: [...]                # any top-level field may be replaced
 
+``vat simulate --random SEED WS`` draws a whole yard from a seed (:mod:`vat.simulate.random_yard`)
+and writes it to ``WS/truth/scene.yaml`` in this format.
+
 Container local frame: x along the length (``front`` end at +x, ``door`` end at -x),
 y across (``left`` side at +y, ``right`` at -y), z up from the ground.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,9 +78,12 @@ from ..iso6346 import SIZE_CLASSES
 
 # The sizes the simulator builds: ISO 668 external (length, width, height), metres, from
 # vat.iso6346's table.
+# (tools/train_detector.py draws from these three with fixed probabilities: keep them.)
 CONTAINER_SIZES = {k: SIZE_CLASSES[k] for k in ("20ft", "40ft", "40ft_hc")}
 # ISO 6346 size-type codes painted under the container code.
 SIZE_TYPE_CODES = {"20ft": "22G1", "40ft": "42G1", "40ft_hc": "45G1"}
+# The size code (length, height characters) a painted size-type code must start with.
+SIZE_CODE_PREFIXES = {"20ft": ("20", "22"), "40ft": ("40", "42"), "40ft_hc": ("45",)}
 
 COLORS = {
     "blue": (28, 70, 140), "red": (150, 35, 30), "grey": (120, 124, 126), "gray": (120, 124, 126),
@@ -71,6 +95,10 @@ WEATHERS = ("sunny", "overcast", "rain")
 GROUNDS = ("asphalt", "concrete")
 FACES = ("left", "right", "door", "front")
 OCCLUDER_TYPES = ("car", "pallet", "scaffolding", "box")
+WALLS = ("corrugated", "plain")
+CODE_POSITIONS = ("door_top", "front_top", "centre_top", "door_middle")
+FONTS = ("simplex", "duplex", "complex", "triplex", "italic")
+CODE_HEIGHT = 0.28  # m, the side code's letter height (the bundled scenes' look)
 TAG_SIZE = 0.167  # m, the black square's edge (thesis)
 
 
@@ -84,6 +112,17 @@ class TagSpec:
 
 
 @dataclass
+class Markings:
+    """How a container's code is painted; the defaults are the bundled scenes' look."""
+    size_code: str | None = "default"  # "default": SIZE_TYPE_CODES of the size; None: not painted
+    position: str = "door_top"
+    font: str = "duplex"
+    height: float = CODE_HEIGHT  # m
+    door_code: bool = True
+    owner_mark: bool = True
+
+
+@dataclass
 class ContainerSpec:
     id: str
     size_class: str
@@ -92,6 +131,17 @@ class ContainerSpec:
     yaw: float  # radians
     code: str | None = None
     tag: TagSpec | None = None
+    z0: float = 0.0  # m, height of the container's floor (0 on the ground; a stack's upper boxes higher)
+    walls: str = "corrugated"
+    dirt: float = 1.0
+    markings: Markings = field(default_factory=Markings)
+    on: str | None = None  # the container this one stands on
+
+    @property
+    def size_type_code(self) -> str | None:
+        """The size-type code painted on it (None: none painted)."""
+        m = self.markings.size_code
+        return SIZE_TYPE_CODES[self.size_class] if m == "default" else m
 
     @property
     def size(self):
@@ -128,6 +178,7 @@ class Scene:
     source: str = ""
     vision_frame: tuple = (0.0, 0.0, 0.0)  # (x, y, yaw rad) of the survey's vision origin in the yard
     changes: list = field(default_factory=list)  # true changes from a base scene (overrides)
+    intrinsics: dict = field(default_factory=dict)  # camera -> (fx, fy, cx, cy, k1..k4) at 1920x1080
 
 
 NOISE_KEYS = {"position_sigma": 0.0, "drift_per_m": 0.0, "yaw_drift_deg_per_m": 0.0,
@@ -196,7 +247,9 @@ def _check_layout(where, containers, route):
     fps = [_footprint(c) for c in containers]
     for i in range(len(fps)):
         for j in range(i + 1, len(fps)):
-            if _rectangles_overlap(fps[i], fps[j]):
+            a, b = containers[i], containers[j]
+            apart_in_height = a.z0 >= b.z0 + b.size[2] - 1e-6 or b.z0 >= a.z0 + a.size[2] - 1e-6
+            if not apart_in_height and _rectangles_overlap(fps[i], fps[j]):
                 raise VatError(where, f"containers {containers[i].id} and {containers[j].id} overlap")
     for c, fp in zip(containers, fps):
         for k in range(len(route) - 1):
@@ -215,6 +268,70 @@ def _vision_frame(where, v):
         raise VatError(where, "field 'vision_frame' must be {x, y, yaw_deg}")
     return (_num(f"{where}: vision_frame", v, "x", 0.0), _num(f"{where}: vision_frame", v, "y", 0.0),
             np.radians(_num(f"{where}: vision_frame", v, "yaw_deg", 0.0)))
+
+
+def _bool(where, d, key, default):
+    v = d.get(key, default)
+    if not isinstance(v, bool):
+        raise VatError(where, f"field '{key}' must be true or false, got {v!r}")
+    return v
+
+
+def _choice(where, d, key, default, allowed):
+    v = d.get(key, default)
+    if v not in allowed:
+        raise VatError(where, f"field '{key}': {v!r} is not one of {', '.join(allowed)}")
+    return v
+
+
+def _markings(where, m, size_class) -> Markings:
+    if m is None:
+        return Markings()
+    if not isinstance(m, dict):
+        raise VatError(where, "field 'markings' must be a mapping")
+    known = {"size_code", "position", "font", "height", "door_code", "owner_mark"}
+    for k in m:
+        if k not in known:
+            raise VatError(f"{where}: markings", f"unknown field '{k}' (known: {', '.join(sorted(known))})")
+    w = f"{where}: markings"
+    sc = m.get("size_code", True)
+    if sc is True:
+        sc = "default"
+    elif sc is False or sc is None:
+        sc = None
+    else:
+        sc = str(sc).upper()
+        if not re.fullmatch(r"[24L][0245][A-Z][0-9]", sc) or sc[:2] not in SIZE_CODE_PREFIXES[size_class]:
+            raise VatError(w, f"field 'size_code': {sc!r} is not an ISO 6346 size-type code of a {size_class} "
+                              f"container (it starts {' or '.join(SIZE_CODE_PREFIXES[size_class])})")
+    return Markings(sc, _choice(w, m, "position", "door_top", CODE_POSITIONS), _choice(w, m, "font", "duplex", FONTS),
+                    _num(w, m, "height", CODE_HEIGHT, lo=0.08, hi=0.5), _bool(w, m, "door_code", True),
+                    _bool(w, m, "owner_mark", True))
+
+
+def _intrinsics(where, doc) -> dict:
+    """``cameras: {c0: [fx, fy, cx, cy, k1, k2, k3, k4], ...}`` at 1920x1080."""
+    from ..survey import CAMERA_NAMES
+    v = doc.get("cameras")
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise VatError(where, "field 'cameras' must map camera names (c0..c4) to [fx, fy, cx, cy, k1, k2, k3, k4]")
+    out = {}
+    for name, p in v.items():
+        w = f"{where}: cameras.{name}"
+        if name not in CAMERA_NAMES:
+            raise VatError(w, f"unknown camera (the ring has {', '.join(CAMERA_NAMES)})")
+        try:
+            vals = tuple(float(x) for x in p)
+        except (TypeError, ValueError):
+            vals = ()
+        if len(vals) != 8 or not all(np.isfinite(vals)):
+            raise VatError(w, f"must be [fx, fy, cx, cy, k1, k2, k3, k4] (numbers, 1920x1080), got {p!r}")
+        if not (200 <= vals[0] <= 2000 and 200 <= vals[1] <= 2000 and 0 < vals[2] < 1920 and 0 < vals[3] < 1080):
+            raise VatError(w, "fx, fy must lie in 200..2000 px and cx, cy inside the 1920x1080 image")
+        out[name] = vals
+    return out
 
 
 def load_scene(path) -> Scene:
@@ -328,8 +445,18 @@ def parse_scene(doc: dict, where: str = "scene") -> Scene:
             H = CONTAINER_SIZES[size][2]
             tag = TagSpec(tid, face, _num(w, t, "height", 1.4, lo=0.15, hi=H - 0.15), _num(w, t, "offset", 0.0),
                           _num(w, t, "size", TAG_SIZE, lo=0.02, hi=1.0))
-        containers.append(ContainerSpec(cid, size, _color(w, c.get("color", "blue")), _xy(w, c, "center"),
-                                        np.radians(_num(w, c, "yaw_deg", 0.0)), code, tag))
+        z0, below = 0.0, None
+        if c.get("on") is not None:
+            below = next((b for b in containers if b.id == str(c["on"])), None)
+            if below is None:
+                raise VatError(w, f"field 'on': no container {c['on']} listed before this one")
+            z0 = below.z0 + below.size[2]
+        center = _xy(w, c, "center") if below is None or "center" in c else below.center
+        yaw = np.radians(_num(w, c, "yaw_deg", 0.0)) if below is None or "yaw_deg" in c else below.yaw
+        containers.append(ContainerSpec(cid, size, _color(w, c.get("color", "blue")), center, yaw, code, tag, z0,
+                                        _choice(w, c, "walls", "corrugated", WALLS),
+                                        _num(w, c, "dirt", 1.0, lo=0.0, hi=3.0),
+                                        _markings(w, c.get("markings"), size), below.id if below else None))
     if not containers:
         raise VatError(where, "field 'containers' must list at least one container")
     _check_layout(where, containers, pts)
@@ -373,4 +500,5 @@ def parse_scene(doc: dict, where: str = "scene") -> Scene:
         source=where,
         vision_frame=_vision_frame(where, doc.get("vision_frame")),
         changes=list(doc.get("_changes") or []),
+        intrinsics=_intrinsics(where, doc),
     )

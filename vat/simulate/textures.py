@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .scene import SIZE_TYPE_CODES, ContainerSpec
+from .scene import CODE_HEIGHT, ContainerSpec
 
 
 @dataclass
@@ -95,6 +95,9 @@ def _weather(img: np.ndarray, rng: np.random.Generator, ppm: float, amount: floa
     img *= (1.0 - 0.14 * amount * streak)[..., None]
     rust_n = fractal_noise(h, w, rng, base_cells=max(w, h) / ppm * 1.5, octaves=5)
     rust = np.clip((rust_n - 0.45) * 6.0, 0, 1) * amount
+    if amount > 1.5:
+        # Heavier than the default roof (1.5, which keeps its look): rust covers the paint, no more.
+        rust = np.minimum(rust, 1.0)
     if keep is not None:
         # Markings are kept legible (ISO 6346 requires it): rust spares them mostly.
         rust *= 1.0 - 0.85 * keep
@@ -109,6 +112,11 @@ def _weather(img: np.ndarray, rng: np.random.Generator, ppm: float, amount: floa
     return img
 
 
+FONTS = {"simplex": cv2.FONT_HERSHEY_SIMPLEX, "duplex": cv2.FONT_HERSHEY_DUPLEX,
+         "complex": cv2.FONT_HERSHEY_COMPLEX, "triplex": cv2.FONT_HERSHEY_TRIPLEX,
+         "italic": cv2.FONT_HERSHEY_COMPLEX | cv2.FONT_ITALIC}
+
+
 def _ink(base_bgr):
     lum = 0.114 * base_bgr[0] + 0.587 * base_bgr[1] + 0.299 * base_bgr[2]
     return (25, 25, 25) if lum > 140 else (235, 235, 235)
@@ -116,18 +124,27 @@ def _ink(base_bgr):
 
 def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float = 128.0) -> dict:
     """Textures for the faces of one container: '+y' (left side), '-y' (right side),
-    '+x' (front end), '-x' (door end), '+z' (roof)."""
+    '+x' (front end), '-x' (door end), '+z' (roof).  ``spec.walls``, ``spec.dirt`` and
+    ``spec.markings`` choose the look (their defaults draw the bundled scenes' look)."""
     L, W, H = spec.size
     base = _srgb(spec.color) * (0.92 + 0.16 * rng.random())
     ink = _ink(base)
     code = spec.code
+    mk = spec.markings
+    font = FONTS[mk.font]
+    r = mk.height / CODE_HEIGHT  # 1.0 for the default look: every size below is unchanged
+    size_code = spec.size_type_code
+    dirt = spec.dirt
     out = {}
 
     def wall(length_m, pitch, frame_rails=True):
         w, h = int(round(length_m * ppm)), int(round(H * ppm))
         img = np.empty((h, w, 3), np.float32)
         img[:] = base
-        slope = np.tile(_corrugation(w, ppm, pitch), (h, 1))
+        if spec.walls == "plain":
+            slope = np.zeros((h, w), np.float32)
+        else:
+            slope = np.tile(_corrugation(w, ppm, pitch), (h, 1))
         if frame_rails:
             rail = int(0.16 * ppm)
             post = int(0.12 * ppm)
@@ -145,26 +162,34 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
         w, h = img.shape[1], img.shape[0]
         _MARKINGS = np.zeros((h, w), np.float32)
         if code:
-            # ISO 6346 marking near the top corner at the door end, as painted on real boxes.
+            # ISO 6346 marking near the top corner at the door end, as painted on real boxes
+            # (or where ``markings.position`` puts it).
             door_at_right = face == "+y"  # +y side seen from outside: the door end (-x) is on the right
-            th = int(0.28 * ppm)
+            th = int(0.28 * r * ppm)
             txt1 = f"{code[:4]} {code[4:10]}"
-            tw = cv2.getTextSize(txt1, cv2.FONT_HERSHEY_DUPLEX, th / 22.0, max(1, th // 9))[0][0]
-            x0 = w - tw - int(0.9 * ppm) if door_at_right else int(0.5 * ppm)
-            y0 = int(0.62 * ppm)
-            x1 = x0 + _text(img, txt1, (x0, y0), th, ink) + int(0.12 * ppm)
-            _text(img, code[10], (x1, y0), th, ink)
-            cv2.rectangle(img, (x1 - int(0.05 * ppm), y0 - th - int(0.05 * ppm)),
-                          (x1 + int(0.25 * ppm), y0 + int(0.07 * ppm)), ink, max(1, th // 10))
-            _text(img, SIZE_TYPE_CODES[spec.size_class], (x0, y0 + int(0.42 * ppm)), int(0.2 * ppm), ink)
-            # A large owner mark mid-side: a feature-rich region for matching.
-            _text(img, code[:3] + " LINES", (int(w * 0.3), int(h * 0.6)), int(0.55 * ppm), ink,
-                  font=cv2.FONT_HERSHEY_TRIPLEX)
+            tw = cv2.getTextSize(txt1, font, th / 22.0, max(1, th // 9))[0][0]
+            at_right = {"door_top": door_at_right, "door_middle": door_at_right, "front_top": not door_at_right,
+                        "centre_top": None}[mk.position]
+            if at_right is None:
+                x0 = (w - tw) // 2 - int(0.2 * r * ppm)
+            else:
+                x0 = w - tw - int(0.9 * r * ppm) if at_right else int(0.5 * r * ppm)
+            y0 = int(0.62 * r * ppm) if mk.position != "door_middle" else int(0.45 * h)
+            x1 = x0 + _text(img, txt1, (x0, y0), th, ink, font=font) + int(0.12 * r * ppm)
+            _text(img, code[10], (x1, y0), th, ink, font=font)
+            cv2.rectangle(img, (x1 - int(0.05 * r * ppm), y0 - th - int(0.05 * r * ppm)),
+                          (x1 + int(0.25 * r * ppm), y0 + int(0.07 * r * ppm)), ink, max(1, th // 10))
+            if size_code:
+                _text(img, size_code, (x0, y0 + int(0.42 * r * ppm)), int(0.2 * r * ppm), ink, font=font)
+            if mk.owner_mark:
+                # A large owner mark mid-side: a feature-rich region for matching.
+                _text(img, code[:3] + " LINES", (int(w * 0.3), int(h * 0.6)), int(0.55 * ppm), ink,
+                      font=cv2.FONT_HERSHEY_TRIPLEX)
         # CSC plate and small notices.
         px, py = int(rng.uniform(0.15, 0.3) * w), int(h - 0.6 * ppm)
         cv2.rectangle(img, (px, py), (px + int(0.25 * ppm), py + int(0.16 * ppm)), (190, 190, 185), -1)
         _clear_tag_patch(img, spec, face, L, H, base, ppm)
-        img = _weather(img, rng, ppm, keep=cv2.GaussianBlur(_MARKINGS, (0, 0), 3))
+        img = _weather(img, rng, ppm, amount=dirt, keep=cv2.GaussianBlur(_MARKINGS, (0, 0), 3))
         _MARKINGS = None
         out[face] = _pack(img, slope)
 
@@ -189,29 +214,33 @@ def container_textures(spec: ContainerSpec, rng: np.random.Generator, ppm: float
             cv2.rectangle(img, (x - int(0.04 * ppm), int(yh * h) - int(0.05 * ppm)),
                           (x + int(0.04 * ppm), int(yh * h) + int(0.05 * ppm)), (50, 50, 50), -1)
     if code:
-        th = int(0.13 * ppm)
+        # The door's letters are smaller (0.13 m at the default look); at most what fits the door.
+        rd = min(r, 1.3)
+        th = int(0.13 * rd * ppm)
         x0, y0 = int(mid + 0.08 * ppm), int(0.45 * ppm)
-        _text(img, code[:4], (x0, y0), th, ink)
-        xs = x0 + _text(img, code[4:10], (x0, y0 + int(0.2 * ppm)), th, ink) + int(0.06 * ppm)
-        _text(img, code[10], (xs, y0 + int(0.2 * ppm)), th, ink)
-        cv2.rectangle(img, (xs - int(0.03 * ppm), y0 + int(0.2 * ppm) - th - int(0.03 * ppm)),
-                      (xs + int(0.13 * ppm), y0 + int(0.24 * ppm)), ink, max(1, th // 10))
-        _text(img, SIZE_TYPE_CODES[spec.size_class], (x0, y0 + int(0.42 * ppm)), th, ink)
+        if mk.door_code:
+            _text(img, code[:4], (x0, y0), th, ink, font=font)
+            xs = x0 + _text(img, code[4:10], (x0, y0 + int(0.2 * rd * ppm)), th, ink, font=font) + int(0.06 * rd * ppm)
+            _text(img, code[10], (xs, y0 + int(0.2 * rd * ppm)), th, ink, font=font)
+            cv2.rectangle(img, (xs - int(0.03 * rd * ppm), y0 + int(0.2 * rd * ppm) - th - int(0.03 * rd * ppm)),
+                          (xs + int(0.13 * rd * ppm), y0 + int(0.24 * rd * ppm)), ink, max(1, th // 10))
+            if size_code:
+                _text(img, size_code, (x0, y0 + int(0.42 * rd * ppm)), th, ink, font=font)
         # Data panel on the left door (tare, max gross): rows of small text.
         for i, line in enumerate(("MAX GROSS 30480 KG", "TARE 2200 KG", "NET 28280 KG")):
             _text(img, line, (int(0.08 * ppm), int(0.5 * ppm) + i * int(0.08 * ppm)), int(0.05 * ppm), ink, 1)
     _clear_tag_patch(img, spec, "-x", W, H, base, ppm)
-    img = _weather(img, rng, ppm, keep=cv2.GaussianBlur(_MARKINGS, (0, 0), 3))
+    img = _weather(img, rng, ppm, amount=dirt, keep=cv2.GaussianBlur(_MARKINGS, (0, 0), 3))
     _MARKINGS = None
     out["-x"] = _pack(img, slope)
 
     img, slope = wall(W, 0.23)
-    out["+x"] = _pack(_weather(img, rng, ppm), slope)
+    out["+x"] = _pack(_weather(img, rng, ppm, amount=dirt), slope)
 
     w, h = int(round(L * ppm / 2)), int(round(W * ppm / 2))
     roof = np.empty((h, w, 3), np.float32)
     roof[:] = base * 0.9
-    roof = _weather(roof, rng, ppm / 2, amount=1.5)
+    roof = _weather(roof, rng, ppm / 2, amount=1.5 * dirt)
     out["+z"] = _pack(roof, np.zeros((h, w), np.float32), ppm / 2)
     return out
 
