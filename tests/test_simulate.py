@@ -186,3 +186,43 @@ def test_bundled_scenes_parse():
     assert {c.id: c.tag.id for c in over.containers if c.tag} == {"B1": 1, "R1": 3, "B2": 4, "Y1": 18}
     rows = load_scene(SCENES / "yard_rows.yaml")
     assert len(rows.containers) >= 20 and {c.size_class for c in rows.containers} >= {"20ft", "40ft"}
+
+
+# tiny.yaml's render as the simulator made it before the randomised-yard fields (issue #21):
+# the new fields default to the old look, so every file must stay byte-identical.  The
+# images' digest depends on OpenCV's JPEG encoder and NumPy's generators too: after an
+# upgrade of either, re-record it (and check the truth files did not change).
+TINY_IMAGES_SHA256 = "ea0ea508b7005af0244e21bf53cfbc87031b83ca7a10e3b64b0a1e9dfa97d738"
+TINY_FILES_SHA256 = {  # first 16 hex digits of each file's SHA-256
+    "survey/frames.csv": "62e15031eb8a6744", "survey/rig.yaml": "6fa2e5a737a82cf8",
+    "truth/boxes.json": "a3b448c4ca78dd11", "truth/changes.json": "3255caf18b28ca59",
+    "truth/containers.json": "3a27db8226220432", "truth/frames.csv": "62e15031eb8a6744",
+    "truth/mot/c0.txt": "d5ce7078a7bb8599", "truth/mot/c1.txt": "3056dcb9941a3512",
+    "truth/mot/c2.txt": "d5e636f3195c8e40", "truth/mot/c3.txt": "849d5b8b2580c934",
+    "truth/mot/c4.txt": "ee53108b3d2e138f", "truth/rig.yaml": "6fa2e5a737a82cf8",
+    "truth/scene.yaml": "26e68768630f6e47", "truth/tags.json": "87ed27d2eeb97dda",
+}
+
+
+def test_tiny_renders_as_before(tiny_workspace):
+    import hashlib
+    files = sorted(p.relative_to(tiny_workspace) for p in tiny_workspace.rglob("*") if p.is_file())
+    images = [p for p in files if p.parts[:2] == ("survey", "images")]
+    others = {str(p): hashlib.sha256((tiny_workspace / p).read_bytes()).hexdigest()[:16] for p in files
+              if p not in images}
+    assert others == TINY_FILES_SHA256
+    h = hashlib.sha256()
+    for p in images:
+        h.update(str(p).encode())
+        h.update(hashlib.sha256((tiny_workspace / p).read_bytes()).digest())
+    assert len(images) == 30 and h.hexdigest() == TINY_IMAGES_SHA256
+
+
+def test_bundled_scenes_keep_the_default_look():
+    """No bundled scene uses the randomised-yard fields: defaults everywhere."""
+    from vat.simulate.scene import Markings
+    for p in sorted(SCENES.glob("*.yaml")):
+        s = load_scene(p)
+        assert s.intrinsics == {}
+        for c in s.containers:
+            assert (c.z0, c.walls, c.dirt, c.markings, c.on) == (0.0, "corrugated", 1.0, Markings(), None), (p, c.id)

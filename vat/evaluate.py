@@ -9,8 +9,10 @@ Inventory metrics (thesis section 3.4.7, table 4.3), computed from ``inventory.j
 * **DM**   duplicate models (a second or later model on an already localized asset)
 
 plus the count error (models - assets), false containers (models on no asset), the mean
-position error (m, footprint centres in the ground plane) and the mean heading error
-(degrees, modulo 180).
+position error (m, footprint centres in the ground plane), the mean heading error
+(degrees, modulo 180) and the size-class accuracy (localized assets whose model has the
+true size class, 20ft | 40ft | 40ft_hc, / localized assets: ``size_class_right``,
+``size_class_accuracy``; per asset ``size_class`` and ``size_class_found``).
 
 A model belongs to the asset whose footprint lies nearest its centre, if that is within
 ``EvaluateConfig.match_gate_m``; of several models on one asset, the nearest to its centre
@@ -31,8 +33,9 @@ import numpy as np
 
 from .config import EvaluateConfig
 from .errors import VatError
-from .geometry import heading_error_deg
+from .geometry import heading_error_deg, point_polygon_distance
 from .io import read_json, write_json
+from .workspace import Workspace, read_inventory
 
 THESIS_TABLE_4_3 = {
     # weather: (LA, LAGT, IDA, DM) with generated SORT tracks (GTT = no)
@@ -42,38 +45,14 @@ THESIS_TABLE_4_3 = {
 
 
 def load_inventory(path) -> list[dict]:
-    doc = read_json(Path(path), "inventory")
-    items = doc.get("containers") if isinstance(doc, dict) else None
-    if not isinstance(items, list):
-        raise VatError(path, "field 'containers' must be a list")
-    for i, c in enumerate(items):
-        ctr = c.get("center") if isinstance(c, dict) else None
-        if not isinstance(ctr, list) or len(ctr) < 2 or not all(isinstance(v, (int, float)) for v in ctr[:2]):
-            raise VatError(f"{path}: containers[{i}]", "field 'center' must be [x, y, z] in metres")
-    return items
-
-
-def _point_polygon_distance(p, poly) -> float:
-    """Distance (m) from a 2D point to a convex polygon (0 inside)."""
-    poly = np.asarray(poly, float)
-    inside = True
-    best = np.inf
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        ab = b - a
-        cross = ab[0] * (p[1] - a[1]) - ab[1] * (p[0] - a[0])
-        if cross < 0:
-            inside = False
-        t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12), 0, 1)
-        best = min(best, float(np.linalg.norm(p - (a + t * ab))))
-    return 0.0 if inside else best
+    """The rows of an inventory.json (its shape checked: :func:`vat.workspace.read_inventory`)."""
+    return read_inventory(path)["containers"]
 
 
 def _model_contains(model: dict, point, tol: float) -> bool:
     p = np.asarray(point, float)
     if model.get("footprint"):
-        return _point_polygon_distance(p[:2], model["footprint"]) <= tol
+        return point_polygon_distance(p[:2], model["footprint"]) <= tol
     if model.get("radius"):
         return float(np.linalg.norm(p - np.asarray(model["center"], float)[:3])) <= model["radius"] + tol
     return False
@@ -86,7 +65,7 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
     assign = []  # (model index, asset index or -1, distance to asset centre)
     for mi, m in enumerate(models):
         c = np.asarray(m["center"], float)[:2]
-        dists = [_point_polygon_distance(c, t["footprint"]) for t in truth_containers]
+        dists = [point_polygon_distance(c, t["footprint"]) for t in truth_containers]
         k = int(np.argmin(dists)) if dists else -1
         if k >= 0 and dists[k] <= cfg.match_gate_m:
             assign.append((mi, k, float(np.linalg.norm(c - np.asarray(truth_containers[k]["center"][:2])))))
@@ -110,7 +89,7 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
     for k, t in enumerate(truth_containers):
         row = {"id": t["id"], "localized": k in primary, "model": None, "position_error_m": None,
                "heading_error_deg": None, "tag_id": t.get("tag_id"), "tag_found": None, "code": t.get("code"),
-               "code_found": None}
+               "code_found": None, "size_class": t.get("size_class"), "size_class_found": None}
         if k in primary:
             m = models[primary[k]]
             row["model"] = m.get("id", primary[k])
@@ -123,6 +102,7 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
                 head_err.append(h)
             row["tag_found"] = m.get("tag_id")
             row["code_found"] = m.get("iso_code")
+            row["size_class_found"] = m.get("size_class")
             if t.get("tag_id") is not None:
                 tag = tags_by_container.get(t["id"])
                 if tag is not None and _model_contains(m, tag["center"], cfg.tag_tolerance_m):
@@ -132,6 +112,7 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         per_asset.append(row)
     coded = [t for t in truth_containers if t.get("code")]
     codes_read = sum(1 for r in per_asset if r["code"] and r["code_found"] == r["code"])
+    size_right = sum(1 for r in per_asset if r["localized"] and r["size_class"] and r["size_class_found"] == r["size_class"])
     return {
         "assets": n, "models": len(models),
         "LA": len(primary) / n if n else 0.0, "localized": len(primary),
@@ -141,6 +122,7 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         "codes_read": codes_read, "coded": len(coded),
         "mean_position_error_m": float(np.mean(pos_err)) if pos_err else None,
         "mean_heading_error_deg": float(np.mean(head_err)) if head_err else None,
+        "size_class_right": size_right, "size_class_accuracy": size_right / len(primary) if primary else None,
         "per_asset": per_asset,
     }
 
@@ -171,7 +153,7 @@ def format_inventory_table(m: dict, weather: str | None = None) -> str:
 
 
 def load_truth(workspace) -> tuple[list[dict], list[dict], str | None]:
-    truth = Path(workspace) / "truth"
+    truth = Workspace(workspace).truth
     if not truth.is_dir():
         raise VatError(truth, "no ground truth in this workspace (simulated surveys have one)")
     containers = read_json(truth / "containers.json", "truth containers")["containers"]
@@ -189,14 +171,12 @@ def evaluate_workspace(workspace, cfg: EvaluateConfig | None = None, log=print) 
     ``report/metrics.json`` and prints the table beside the thesis' table 4.3."""
     workspace = Path(workspace)
     containers, tags, weather = load_truth(workspace)
-    inv = workspace / "inventory.json"
-    if not inv.is_file():
-        raise VatError(inv, "not found: the inventory stage has not run on this workspace yet")
-    metrics = score_inventory(load_inventory(inv), containers, tags, cfg)
+    ws = Workspace(workspace)
+    metrics = score_inventory(load_inventory(ws.inventory), containers, tags, cfg)
     metrics["weather"] = weather
-    write_json(workspace / "report" / "metrics.json", metrics)
+    write_json(ws.report / "metrics.json", metrics)
     log(format_inventory_table(metrics, weather))
-    log(f"evaluate: wrote {workspace / 'report' / 'metrics.json'}")
+    log(f"evaluate: wrote {ws.report / 'metrics.json'}")
     return metrics
 
 
@@ -205,8 +185,8 @@ def evaluate_tracks(workspace, tracks_dir=None, log=print) -> dict:
     and overall (the thesis' table 4.2)."""
     from .mot_metrics import format_mot_table, score_mot_many
     workspace = Path(workspace)
-    gt_dir = workspace / "truth" / "mot"
-    res_dir = Path(tracks_dir) if tracks_dir else workspace / "tracks"
+    gt_dir = Workspace(workspace).truth / "mot"
+    res_dir = Path(tracks_dir) if tracks_dir else Workspace(workspace).tracks
     if not gt_dir.is_dir():
         raise VatError(gt_dir, "no ground-truth tracks")
     if not res_dir.is_dir():
@@ -219,6 +199,6 @@ def evaluate_tracks(workspace, tracks_dir=None, log=print) -> dict:
     if not seqs:
         raise VatError(res_dir, "holds no per-camera track files c0.txt .. c4.txt")
     rows = score_mot_many(seqs)
-    write_json(workspace / "report" / "tracking.json", rows)
+    write_json(Workspace(workspace).report / "tracking.json", rows)
     log(format_mot_table(rows))
     return rows

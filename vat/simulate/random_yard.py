@@ -224,8 +224,10 @@ def random_scene(seed: int, image_factor: float = 1.0, length: float | None = No
 
     entries = []
     rows_of_side = {}
+    layout = {}
     for side in (1, -1):
         kind = str(rng.choice(["side_by_side", "end_to_end", "scattered", "empty"], p=[0.35, 0.35, 0.18, 0.12]))
+        layout["left" if side > 0 else "right"] = kind
         near = float(rng.uniform(3.2, 7.0))
         x0, x1 = float(rng.uniform(-3.0, 3.0)), lane_len + float(rng.uniform(-2.0, 3.0))
         if kind == "scattered":
@@ -238,10 +240,13 @@ def random_scene(seed: int, image_factor: float = 1.0, length: float | None = No
                 depth = max(CONTAINER_SIZES[e["size"]][0] for e in row) if kind == "side_by_side" else 2.438
                 gap = rng.uniform(0.25, 0.4) if rng.random() < 0.5 else rng.uniform(0.4, 2.0)
                 kind2 = str(rng.choice(["side_by_side", "end_to_end"]))
+                layout[("left" if side > 0 else "right") + "_second_row"] = kind2
                 entries += _row(yard, rng, side, kind2, near + depth + gap, x0 + float(rng.uniform(-2, 2)), x1)
     if rng.random() < 0.5:  # one container turned to the rows, wherever it fits
         side = 1 if rng.random() < 0.5 else -1
-        entries += _scattered(yard, rng, side, float(rng.uniform(3.0, 6.0)), 0.0, lane_len, 1, (15.0, 75.0))
+        turned = _scattered(yard, rng, side, float(rng.uniform(3.0, 6.0)), 0.0, lane_len, 1, (15.0, 75.0))
+        entries += turned
+        layout["turned"] = len(turned)
     if len(entries) < 2:  # a yard needs containers: an end-to-end row close to the lane
         entries += _row(yard, rng, 1, "end_to_end", 4.0, 0.0, lane_len)
 
@@ -322,10 +327,13 @@ def random_scene(seed: int, image_factor: float = 1.0, length: float | None = No
         shift = top.pop("_shift", None)
         if shift is not None:
             yaw = np.radians(b["yaw_deg"])
-            top["center"] = [round(b["center"][0] + shift * np.cos(yaw), 3), round(b["center"][1] + shift * np.sin(yaw), 3)]
+            top["center"] = [round(float(b["center"][0] + shift * np.cos(yaw)), 3),
+                             round(float(b["center"][1] + shift * np.sin(yaw)), 3)]
         out.append(_ordered(top))
     doc["containers"] = out
     doc["occluders"] = [_ordered(place(o)) for o in occluders]
+    layout["stacked"] = len(stacked)
+    doc["_layout"] = layout  # what was drawn (rows per side of the lane); not a scene field
     parse_scene(doc, f"random:{seed}")  # the draw is a valid scene (no overlaps, the route clear)
     return doc
 
@@ -341,6 +349,8 @@ def write_scene_yaml(path, doc: dict) -> None:
     """A scene mapping as a scene file (floats written exactly: it renders the same again)."""
     head = (f"# {doc.get('name', 'scene')}: drawn by `vat simulate --random` (vat.simulate.random_yard);\n"
             f"# `vat simulate THIS_FILE WORKSPACE` renders it again.\n")
+    if doc.get("_layout"):
+        head += "# layout: " + ", ".join(f"{k} {v}" for k, v in doc["_layout"].items()) + "\n"
     body = yaml.safe_dump({k: v for k, v in doc.items() if not k.startswith("_")}, sort_keys=False,
                           default_flow_style=None, width=120)
     Path(path).write_text(head + body)
