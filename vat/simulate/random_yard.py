@@ -37,7 +37,7 @@ from .. import iso6346
 from ..geometry import FisheyeCamera
 from ..survey import CAMERA_NAMES
 from .route import _SPOT_C1, _SPOT_C2, _SPOT_INTRINSICS
-from .scene import COLORS, CONTAINER_SIZES, FONTS, _footprint, _rectangles_overlap, parse_scene
+from .scene import CODE_POSITIONS, COLORS, CONTAINER_SIZES, FONTS, _footprint, _rectangles_overlap, parse_scene
 
 RESOLUTIONS = {0.5: (960, 540), 2 / 3: (1280, 720), 1.0: (1920, 1080)}  # image_scale -> size
 _OWNERS = ("MSKU", "TCLU", "CMAU", "HLXU", "TGHU", "MAEU", "CSQU", "OOLU", "SEGU", "TRHU", "GESU", "BMOU",
@@ -114,7 +114,7 @@ def _markings(rng, size_class: str) -> dict:
     else:
         size_code = True if rng.random() < 0.7 else str(rng.choice(_ALT_SIZE_CODES[size_class]))
     return {"size_code": size_code,
-            "position": str(rng.choice(["door_top", "front_top", "centre_top", "door_middle"], p=[0.55, 0.15, 0.15, 0.15])),
+            "position": str(rng.choice(CODE_POSITIONS, p=[0.55, 0.15, 0.15, 0.15])),
             "font": str(rng.choice(FONTS)), "height": round(float(rng.uniform(0.16, 0.34)), 3),
             "door_code": bool(rng.random() < 0.8), "owner_mark": bool(rng.random() < 0.6)}
 

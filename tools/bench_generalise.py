@@ -1,0 +1,178 @@
+"""Benchmark: vat on randomised yards it was never tuned on (issue #21, part 4).
+
+    .venv/bin/python tools/bench_generalise.py N [--first-seed S] [--scale F] [--length M]
+                                                 [--workdir DIR] [--config PRESET] [--set K=V ...]
+
+Simulates N randomised yards (``vat simulate --random SEED``, seeds S, S+1, ..., S+N-1;
+:mod:`vat.simulate.random_yard` says what is drawn), runs ``vat run`` and ``vat evaluate``
+on each (fresh workspaces under ``--workdir``, each in a child process), and prints per
+yard and in total: LA, IDA, ISO codes read, DM, count error, false containers, mean
+position and heading error, and size-class accuracy (localized containers whose model has
+the true size class).  The rows and totals are also written to ``DIR/bench_generalise.json``.
+
+**The default seeds (from 1000) were never used to choose any parameter**: the generator's
+ranges and probabilities were set, and its tests written, on seeds below 100 and a few
+hand-picked renders (0, 3, 7); its smoke runs used seeds below 1000.  Keep it that way: tune
+on seeds below 1000, report on seeds from 1000.
+
+``--scale 0.5`` halves every drawn image size (960x540 -> 480x270) and ``--length 10``
+shortens the lane to 10 m: much faster, for checking that the benchmark runs; the figures
+that count are those at ``--scale 1`` with the drawn lengths.  A yard's workspace is reused
+when its ``truth/scene.yaml`` is the same draw (delete DIR to start afresh).
+
+Limits of the scoring: ``vat evaluate`` matches models to containers in the ground plane,
+so a stacked container and the one under it share a footprint and a model can count for
+either; the yards with stacks say so in their ``layout`` column.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+DEFAULT_FIRST_SEED = 1000
+
+
+def _vat() -> list[str]:
+    exe = Path(sys.executable).parent / "vat"
+    return [str(exe)] if exe.is_file() else [sys.executable, "-c", "import sys; from vat.cli import main; "
+                                                                  "sys.exit(main(sys.argv[1:]))"]
+
+
+def simulate_yard(seed: int, ws: Path, scale: float, length: float | None, workers: int | None) -> dict:
+    """The randomised yard of ``seed`` in ``ws`` (rendered unless the same draw is there)."""
+    from vat.simulate import simulate
+    from vat.simulate.random_yard import random_scene, write_scene_yaml
+    doc = random_scene(seed, image_factor=scale, length=length)
+    have = ws / "truth" / "scene.yaml"
+    if have.is_file():
+        tmp = ws / ".bench_scene.yaml"
+        write_scene_yaml(tmp, doc)
+        same = tmp.read_text() == have.read_text()
+        tmp.unlink()
+        if same and (ws / "survey" / "frames.csv").is_file():
+            return doc
+    simulate(f"random:{seed}", ws, overwrite=True, workers=workers, log=lambda *a: None, scene_doc=doc)
+    return doc
+
+
+def run_vat(args: list[str], log_path: Path) -> int:
+    with open(log_path, "a") as fh:
+        fh.write(f"$ vat {' '.join(args)}\n")
+        fh.flush()
+        return subprocess.run(_vat() + args, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO).returncode
+
+
+def yard_row(seed: int, doc: dict, metrics: dict, seconds: float) -> dict:
+    w, h = int(round(1920 * doc["image_scale"])), int(round(1080 * doc["image_scale"]))
+    per = metrics.get("per_asset") or []
+    pos = [r["position_error_m"] for r in per if r.get("position_error_m") is not None]
+    head = [r["heading_error_deg"] for r in per if r.get("heading_error_deg") is not None]
+    loc = [r for r in per if r.get("localized")]
+    size_right = sum(1 for r in loc if r.get("size_class") and r.get("size_class_found") == r["size_class"])
+    layout = doc.get("_layout", {})
+    return {
+        "seed": seed, "image": f"{w}x{h}", "weather": doc["weather"], "assets": metrics["assets"],
+        "localized": metrics["localized"], "tagged": metrics["tagged"], "identified": metrics["identified"],
+        "coded": metrics["coded"], "codes_read": metrics["codes_read"], "DM": metrics["DM"],
+        "count_error": metrics["count_error"], "false_containers": metrics["false_containers"],
+        "position_errors_m": pos, "heading_errors_deg": head, "size_class_right": size_right,
+        "mean_position_error_m": sum(pos) / len(pos) if pos else None,
+        "mean_heading_error_deg": sum(head) / len(head) if head else None,
+        "size_painted": sum(1 for c in doc["containers"] if (c.get("markings") or {}).get("size_code", True)),
+        "layout": " ".join(f"{k}={v}" for k, v in layout.items() if v), "seconds": round(seconds, 1)}
+
+
+def _f(v, fmt):
+    return "-" if v is None else format(v, fmt)
+
+
+def print_table(rows: list[dict], failed: list[dict]) -> dict:
+    head = (f"{'seed':>5} {'image':>9} {'weather':>8} {'LA':>6} {'IDA':>5} {'codes':>6} {'DM':>3} {'count':>6} "
+            f"{'false':>5} {'pos m':>6} {'head deg':>8} {'size':>6} {'painted':>7} {'s':>6}  layout")
+    print(head)
+    for r in rows:
+        print(f"{r['seed']:>5} {r['image']:>9} {r['weather']:>8} {r['localized']:>3}/{r['assets']:<2} "
+              f"{r['identified']:>2}/{r['tagged']:<2} {r['codes_read']:>3}/{r['coded']:<2} {r['DM']:>3} "
+              f"{r['count_error']:>+6d} {r['false_containers']:>5} {_f(r['mean_position_error_m'], '6.3f')} "
+              f"{_f(r['mean_heading_error_deg'], '8.2f')} {r['size_class_right']:>3}/{r['localized']:<2} "
+              f"{r['size_painted']:>3}/{r['assets']:<3} {r['seconds']:>6.0f}  {r['layout']}")
+    for f in failed:
+        print(f"{f['seed']:>5} FAILED at {f['stage']} (see {f['log']})")
+    tot = {k: sum(r[k] for r in rows) for k in ("assets", "localized", "tagged", "identified", "coded", "codes_read",
+                                                "DM", "count_error", "false_containers", "size_class_right")}
+    pos = [e for r in rows for e in r["position_errors_m"]]
+    hd = [e for r in rows for e in r["heading_errors_deg"]]
+    tot.update({
+        "yards": len(rows), "failed": len(failed), "yards_with_DM": sum(1 for r in rows if r["DM"]),
+        "abs_count_error": sum(abs(r["count_error"]) for r in rows),
+        "LA": tot["localized"] / tot["assets"] if tot["assets"] else None,
+        "IDA": tot["identified"] / tot["tagged"] if tot["tagged"] else None,
+        "size_class_accuracy": tot["size_class_right"] / tot["localized"] if tot["localized"] else None,
+        "mean_position_error_m": sum(pos) / len(pos) if pos else None,
+        "max_position_error_m": max(pos) if pos else None,
+        "mean_heading_error_deg": sum(hd) / len(hd) if hd else None})
+    print(f"total: {tot['yards']} yards ({tot['failed']} failed), {tot['assets']} containers: "
+          f"LA {tot['localized']}/{tot['assets']} ({_f(tot['LA'], '.1%')}), "
+          f"IDA {tot['identified']}/{tot['tagged']} ({_f(tot['IDA'], '.1%')}), "
+          f"codes {tot['codes_read']}/{tot['coded']}, DM {tot['DM']} (in {tot['yards_with_DM']} yards), "
+          f"count error {tot['count_error']:+d} (|sum| per yard {tot['abs_count_error']}), "
+          f"false containers {tot['false_containers']}, "
+          f"position error mean {_f(tot['mean_position_error_m'], '.3f')} m "
+          f"(max {_f(tot['max_position_error_m'], '.2f')}), "
+          f"heading {_f(tot['mean_heading_error_deg'], '.2f')} deg, "
+          f"size class {tot['size_class_right']}/{tot['localized']} ({_f(tot['size_class_accuracy'], '.1%')})")
+    return tot
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("n", type=int, help="how many yards")
+    ap.add_argument("--first-seed", type=int, default=DEFAULT_FIRST_SEED,
+                    help=f"the first yard's seed (default {DEFAULT_FIRST_SEED}: seeds never tuned on)")
+    ap.add_argument("--scale", type=float, default=1.0, help="multiplies the drawn image size (0.5: quick runs)")
+    ap.add_argument("--length", type=float, default=None, help="lane length (m) instead of the drawn 18-32 m")
+    ap.add_argument("--workdir", default="/tmp/vat-generalise", help="where the yards' workspaces go")
+    ap.add_argument("--workers", type=int, default=None, help="render processes")
+    ap.add_argument("--config", default=None, help="vat run's preset")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="vat run's overrides")
+    args = ap.parse_args()
+    workdir = Path(args.workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    opts = (["--config", args.config] if args.config else []) + [a for s in args.set for a in ("--set", s)]
+    rows, failed = [], []
+    for seed in range(args.first_seed, args.first_seed + args.n):
+        ws = workdir / f"yard_{seed}"
+        log = workdir / f"yard_{seed}.log"
+        t0 = time.time()
+        doc = simulate_yard(seed, ws, args.scale, args.length, args.workers)
+        t_sim = time.time() - t0
+        stage = "run"
+        rc = run_vat(["run", str(ws)] + opts, log)
+        if rc == 0:
+            stage = "evaluate"
+            rc = run_vat(["evaluate", str(ws)] + opts, log)
+        if rc != 0:
+            failed.append({"seed": seed, "stage": stage, "log": str(log)})
+            print(f"yard {seed}: vat {stage} failed (exit {rc}); see {log}", flush=True)
+            continue
+        metrics = json.loads((ws / "report" / "metrics.json").read_text())
+        rows.append(yard_row(seed, doc, metrics, time.time() - t0))
+        print(f"yard {seed}: {len(doc['containers'])} containers, {rows[-1]['image']}, simulated in {t_sim:.0f} s, "
+              f"run and evaluated in {time.time() - t0 - t_sim:.0f} s", flush=True)
+    print()
+    tot = print_table(rows, failed)
+    out = {"first_seed": args.first_seed, "n": args.n, "scale": args.scale, "length": args.length,
+           "yards": rows, "failed": failed, "total": tot}
+    (workdir / "bench_generalise.json").write_text(json.dumps(out, indent=1))
+    print(f"wrote {workdir / 'bench_generalise.json'}")
+
+
+if __name__ == "__main__":
+    main()
