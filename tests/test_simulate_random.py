@@ -184,3 +184,12 @@ def test_cli_random_arguments(tmp_path, capsys):
     assert "give only the WORKSPACE" in capsys.readouterr().err
     assert main(["simulate", str(tmp_path / "a")]) == 2
     assert "--random SEED WORKSPACE" in capsys.readouterr().err
+
+
+def test_cli_random_draws_from_the_seed(tmp_path, monkeypatch):
+    import vat.simulate as sim
+    calls = []
+    monkeypatch.setattr(sim, "simulate", lambda where, ws, **kw: calls.append((where, ws, kw["scene_doc"])))
+    assert main(["simulate", "--random", "5", str(tmp_path / "ws")]) == 0
+    (where, ws, doc), = calls
+    assert where == "random:5" and str(ws) == str(tmp_path / "ws") and doc == random_scene(5)
