@@ -61,7 +61,7 @@ def test_evaluate_workspace_writes_metrics(tmp_path):
     (tmp_path / "truth").mkdir()
     (tmp_path / "truth" / "containers.json").write_text(json.dumps({"containers": cs}))
     (tmp_path / "truth" / "tags.json").write_text(json.dumps({"tags": tags}))
-    with pytest.raises(VatError, match="inventory stage has not run"):
+    with pytest.raises(VatError, match="not found: run `vat inventory` first"):
         evaluate_workspace(tmp_path, log=lambda *a: None)
     (tmp_path / "inventory.json").write_text(json.dumps({"containers": [model(0, 5, 0, 1)]}))
     out = []

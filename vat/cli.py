@@ -175,7 +175,7 @@ def cmd_render(args):
 def cmd_diff(args):
     from .diff import diff_workspaces, evaluate_diff
     res = diff_workspaces(args.old, args.new, args.out, log=_log)
-    if (Path(args.new) / "truth" / "changes.json").is_file() and (Path(args.old) / "truth").is_dir():
+    if (Workspace(args.new).truth / "changes.json").is_file() and Workspace(args.old).truth.is_dir():
         ev = evaluate_diff(res, args.old, args.new)
         _log(f"diff: against truth: precision {ev['precision']:.2f}, recall {ev['recall']:.2f} "
              f"({ev['true_positives']} right, {ev['false_positives']} false, {ev['false_negatives']} missed)")
@@ -206,7 +206,7 @@ def cmd_demo(args):
     from .pipeline import run
     from .simulate import simulate
     ws = Path(args.workspace)
-    if (ws / "survey" / "frames.csv").is_file():
+    if (Workspace(ws).survey / "frames.csv").is_file():
         _log(f"demo: reusing the simulated survey in {ws}")
     else:
         from .config import scene_path

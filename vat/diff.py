@@ -27,15 +27,14 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from .errors import VatError
-from .geometry import heading_error_deg
-from .io import write_json, write_text
+from .geometry import heading_error_deg, point_polygon_distance
+from .io import read_json, write_json, write_text
+from .workspace import Workspace, read_inventory
 
 GATE_M = 2.0  # position-only matches farther apart than this are not the same container
 COVERAGE_M = 15.0  # a survey that passed farther than this from a place did not look at it
@@ -44,12 +43,9 @@ UNCHANGED_DEG = 10.0
 
 
 def _load(ws: Path):
-    p = ws / "inventory.json"
-    if not p.is_file():
-        raise VatError(p, "not found: run the pipeline on this workspace first")
-    items = json.loads(p.read_text())["containers"]
+    items = read_inventory(ws)["containers"]
     path = None
-    if (ws / "survey" / "frames.csv").is_file():
+    if (Workspace(ws).survey / "frames.csv").is_file():
         from .survey import load_survey
         s = load_survey(ws, check_images=False)
         path = np.array([f.T_vision_body[:2, 3] for f in s.frames])
@@ -270,10 +266,10 @@ def evaluate_diff(res, old_ws, new_ws) -> dict:
     """Precision and recall of the reported changes against both surveys' truth: each model
     is assigned to the true container it sits on, so the reported status of every true
     container can be compared with ``truth/changes.json``."""
-    from .evaluate import load_truth, _point_polygon_distance
+    from .evaluate import load_truth
     old_truth, _, _ = load_truth(old_ws)
     new_truth, _, _ = load_truth(new_ws)
-    true_changes = json.loads((Path(new_ws) / "truth" / "changes.json").read_text())["changes"]
+    true_changes = read_json(Workspace(new_ws).truth / "changes.json", "truth changes")["changes"]
     truth_status = {c["id"]: c["change"] for c in true_changes}
     old_items, _ = _load(Path(old_ws))
     new_items, _ = _load(Path(new_ws))
@@ -282,7 +278,7 @@ def evaluate_diff(res, old_ws, new_ws) -> dict:
         m = next((x for x in items if x.get("id") == mid), None)
         if m is None:
             return None
-        d = [_point_polygon_distance(np.asarray(m["center"][:2]), t["footprint"]) for t in truth]
+        d = [point_polygon_distance(np.asarray(m["center"][:2]), t["footprint"]) for t in truth]
         k = int(np.argmin(d))
         return truth[k]["id"] if d[k] <= 1.5 else None
     reported = {}

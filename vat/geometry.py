@@ -297,6 +297,23 @@ def convex_overlap_area(a, b) -> float:
     return polygon_area(np.array(out)) if len(out) >= 3 else 0.0
 
 
+def point_polygon_distance(p, poly) -> float:
+    """Distance (m) from a 2D point to a convex polygon (0 inside)."""
+    poly = np.asarray(poly, float)
+    inside = True
+    best = np.inf
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ab = b - a
+        cross = ab[0] * (p[1] - a[1]) - ab[1] * (p[0] - a[0])
+        if cross < 0:
+            inside = False
+        t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12), 0, 1)
+        best = min(best, float(np.linalg.norm(p - (a + t * ab))))
+    return 0.0 if inside else best
+
+
 def polygon_area(P) -> float:
     """Area of a simple polygon ((N, 2) vertices in order), shoelace formula."""
     P = np.asarray(P, float)

@@ -27,6 +27,7 @@ from .io import write_json
 from .iso6346 import SIZE_CLASSES
 from .mot import read_mot
 from .survey import load_survey, read_image
+from .workspace import Workspace
 
 OCR_FRAMES_PER_TRACK = 4
 """OCR reads a track's largest boxes only: the code is legible when the box is big, and
@@ -104,7 +105,7 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
         read_codes_too = cfg.read_codes
     ws = Path(workspace)
     survey = load_survey(ws, check_images=False)
-    tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"
+    tdir = Path(tracks_dir) if tracks_dir else Workspace(ws).tracks
     frames = {f.index: f for f in survey.frames}
     # Per image, the track boxes in it.
     by_image = defaultdict(list)
@@ -167,7 +168,7 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
             row.update(tag_id=int(tag_id), votes={str(k): v for k, v in votes.items()}, position=med.round(4).tolist(),
                        spread_m=round(float(np.median(np.linalg.norm(P - med, axis=1))), 4))
         tracks.append(row)
-    write_json(ws / "tags.json", {"family": cfg.family, "tag_size": cfg.tag_size, "tracks": tracks,
+    write_json(Workspace(ws).tags, {"family": cfg.family, "tag_size": cfg.tag_size, "tracks": tracks,
                                   "detections": detections})
     out = {"tags": tracks}
     if read_codes_too:
@@ -182,7 +183,7 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
             code_rows.append({"track": name, "code": code, "votes": dict(Counter(flat)), "readings": len(flat),
                               "size_type": st.most_common(1)[0][0] if st else None,
                               "size_type_votes": dict(st)})
-        write_json(ws / "codes.json", {"tracks": code_rows})
+        write_json(Workspace(ws).codes, {"tracks": code_rows})
         out["codes"] = code_rows
     ided = sum(1 for t in tracks if t["tag_id"] is not None)
     coded = sum(1 for c in out.get("codes", []) if c["code"])

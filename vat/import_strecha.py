@@ -29,6 +29,7 @@ from .geometry import PinholeCamera, is_rotation, make_T
 from .io import atomic_dir
 from .mot import write_mot
 from .survey import Frame, RigCamera, write_frames, write_rig
+from .workspace import Workspace
 
 
 def read_strecha_camera(path) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[int, int]]:
@@ -89,7 +90,7 @@ def import_strecha(scene_dir, workspace, scale: float = 1.0, log=print) -> dict:
         cam = cam.scaled(scale)
     ws = Path(workspace)
     frames = []
-    with atomic_dir(ws / "survey") as tmp:
+    with atomic_dir(Workspace(ws).survey) as tmp:
         (tmp / "images" / "c0").mkdir(parents=True)
         for i, (n, (K, R, t, _)) in enumerate(zip(names, cams)):
             src = img_dir / n
@@ -113,7 +114,7 @@ def import_strecha(scene_dir, workspace, scale: float = 1.0, log=print) -> dict:
                   allow_outside_images=scale >= 1)
         write_frames(tmp / "frames.csv", frames, camera_names=("c0",))
     rows = [[i + 1, 1, 0, 0, cam.width, cam.height, 1, -1, -1, -1] for i in range(len(frames))]
-    write_mot(ws / "tracks" / "c0.txt", rows)
+    write_mot(Workspace(ws).tracks_file("c0"), rows)
     log(f"import strecha: {len(frames)} images {cam.width}x{cam.height} (scale {scale:g}) from {scene} -> {ws}")
     return {"images": len(frames), "width": cam.width, "height": cam.height, "fx": cam.fx,
-            "survey": str(ws / "survey"), "tracks": str(ws / "tracks" / "c0.txt")}
+            "survey": str(Workspace(ws).survey), "tracks": str(Workspace(ws).tracks_file("c0"))}

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import numpy as np
 
 from .errors import VatError
 from .io import atomic_path, read_cloud_ply, write_json, write_text
+from .workspace import Workspace, read_cloud_index, read_models
 
 CSV_FIELDS = ["id", "tag_id", "iso_code", "iso_code_votes", "x", "y", "z", "size_class", "heading_deg", "n_points", "cameras",
               "tracks", "first_frame", "last_frame", "uncertainty_m"]
@@ -37,10 +37,7 @@ def container_colour(i: int) -> np.ndarray:
 
 
 def load_models(workspace) -> dict:
-    p = Path(workspace) / "models.json"
-    if not p.is_file():
-        raise VatError(p, "not found: run `vat model` first")
-    return json.loads(p.read_text())
+    return read_models(workspace)
 
 
 def inventory_workspace(workspace, log=print) -> list[dict]:
@@ -58,7 +55,7 @@ def write_inventory(workspace, log=print) -> list[dict]:
                                             "footprint", "size", "radius", "n_points", "tracks", "cameras",
                                             "first_frame", "last_frame", "uncertainty_m")})
     inv = {"frame": "vision", "units": "m", "model_kind": doc.get("kind"), "count": len(items), "containers": items}
-    write_json(ws / "inventory.json", inv)
+    write_json(Workspace(ws).inventory, inv)
 
     buf = io.StringIO()
     w = csv.writer(buf)
@@ -112,7 +109,7 @@ def scene_geometry(workspace, models: list[dict]):
     import open3d as o3d
     from .survey import load_survey
     ws = Path(workspace)
-    index = json.loads((ws / "clouds" / "index.json").read_text())["tracks"] if (ws / "clouds" / "index.json").is_file() else {}
+    index = read_cloud_index(ws) if Workspace(ws).cloud_index.is_file() else {}
     pts, cols = [], []
     meshes = o3d.geometry.TriangleMesh()
     for i, m in enumerate(models):
@@ -120,7 +117,7 @@ def scene_geometry(workspace, models: list[dict]):
         for name in m.get("tracks") or []:
             meta = index.get(name)
             if meta:
-                xyz = read_cloud_ply(ws / "clouds" / meta["file"])["xyz"]
+                xyz = read_cloud_ply(Workspace(ws).clouds / meta["file"])["xyz"]
                 pts.append(xyz)
                 cols.append(np.tile(col, (len(xyz), 1)))
         mesh = model_mesh(m)
@@ -142,12 +139,12 @@ def export_scene(workspace, models: list[dict]) -> None:
     import open3d as o3d
     ws = Path(workspace)
     cloud, meshes, traj = scene_geometry(ws, models)
-    (ws / "export").mkdir(exist_ok=True)
+    Workspace(ws).export.mkdir(exist_ok=True)
     for name, writer, geom in (("containers.ply", o3d.io.write_point_cloud, cloud),
                                ("models.ply", o3d.io.write_triangle_mesh, meshes),
                                ("trajectory.ply", o3d.io.write_line_set, traj)):
         if name == "containers.ply" and not cloud.has_points():
             continue  # models without clouds (made elsewhere): no points to colour
-        with atomic_path(ws / "export" / name) as tmp:
+        with atomic_path(Workspace(ws).export / name) as tmp:
             if not writer(str(tmp), geom):
-                raise VatError(ws / "export" / name, "Open3D could not write it")
+                raise VatError(Workspace(ws).export / name, "Open3D could not write it")

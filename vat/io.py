@@ -15,15 +15,40 @@ import numpy as np
 from .errors import VatError
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()  # once, at import: os.umask can only be read by setting it
+
+
+def _make_parent(path: Path) -> None:
+    """The folder ``path`` goes in; a file standing where a folder must go is the user's:
+    VatError naming it, nothing moved."""
+    for p in [path.parent, *path.parent.parents]:
+        if p.exists():
+            if not p.is_dir():
+                raise VatError(p, f"is a file where vat needs a folder (to write {path}): move it away")
+            break
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+
 @contextmanager
 def atomic_path(path):
-    """Yields a temporary path beside ``path``; renames it to ``path`` on success."""
+    """Yields a temporary path beside ``path``; renames it to ``path`` on success.  The file
+    gets the usual mode (0666 less the umask), not the temporary file's 0600, so colleagues'
+    tools can read a workspace."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(path)
+    if path.is_dir():
+        raise VatError(path, "is a folder where vat writes a file: move it away")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -34,10 +59,13 @@ def atomic_path(path):
 def atomic_dir(path):
     """Yields a temporary folder beside ``path``; replaces ``path`` with it on success."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(path)
+    if path.exists() and not path.is_dir():
+        raise VatError(path, "is a file where vat writes a folder: move it away (vat leaves it as it is)")
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
+        os.chmod(tmp, 0o777 & ~_UMASK)
         if path.exists():
             old = path.with_name(f".{path.name}.old")
             if old.exists():
@@ -58,9 +86,11 @@ def read_json(path, what: str):
     if not path.is_file():
         raise VatError(path, f"{what} not found")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise VatError(path, f"not valid JSON ({e.msg} at line {e.lineno})") from None
+    except UnicodeDecodeError as e:
+        raise VatError(path, f"not UTF-8 text (byte {e.start}): not a JSON file vat wrote") from None
 
 
 def read_yaml(path, what: str):
@@ -70,9 +100,11 @@ def read_yaml(path, what: str):
     if not path.is_file():
         raise VatError(path, f"{what} not found")
     try:
-        return yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text(encoding="utf-8-sig"))
     except yaml.YAMLError as e:
         raise VatError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+    except UnicodeDecodeError as e:
+        raise VatError(path, f"not UTF-8 text (byte {e.start}): save it as UTF-8") from None
 
 
 def write_text(path, text: str) -> None:

@@ -54,8 +54,3 @@ def complete(first10: str) -> str:
     """Append the right check digit."""
     return first10.upper() + str(check_digit(first10))
 
-
-def format_code(code: str) -> str:
-    """``CSQU3054383`` -> ``CSQU 305438 3`` (the way it is painted)."""
-    s = re.sub(r"\s+", "", code.upper())
-    return f"{s[:4]} {s[4:10]} {s[10:]}"

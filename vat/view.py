@@ -10,14 +10,11 @@ import numpy as np
 
 from .errors import VatError
 from .inventory import container_colour, model_mesh, scene_geometry
+from .workspace import Workspace, read_inventory
 
 
 def _inventory(workspace) -> list[dict]:
-    import json
-    p = Path(workspace) / "inventory.json"
-    if not p.is_file():
-        raise VatError(p, "not found: run the pipeline (vat run) first")
-    return json.loads(p.read_text())["containers"]
+    return read_inventory(workspace)["containers"]
 
 
 def _label(m: dict) -> str:
@@ -117,7 +114,7 @@ def topdown(workspace, out) -> Path:
     if cloud.has_points():
         P = np.asarray(cloud.points)
         ax.scatter(P[:, 0], P[:, 1], s=0.5, c=np.asarray(cloud.colors), alpha=0.5, linewidths=0)
-    truth = ws / "truth" / "containers.json"
+    truth = Workspace(ws).truth / "containers.json"
     if truth.is_file():
         for c in json.loads(truth.read_text())["containers"]:
             fp = np.array(c["footprint"] + [c["footprint"][0]])

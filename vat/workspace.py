@@ -180,6 +180,15 @@ def workspace(root) -> Workspace:
 # ------------------------------------------------------------------------- readers
 
 
+def _read(path: Path, stage: str):
+    """A stage's JSON artifact; VatError naming the file when it is missing or not JSON."""
+    if path.is_dir():
+        raise VatError(path, "is a folder, expected a JSON file")
+    if not path.is_file():
+        raise VatError(path, f"not found: run `vat {stage}` first")
+    return read_json(path, "file")
+
+
 def _require(doc, path, key: str, kind: type, what: str):
     if not isinstance(doc, dict) or key not in doc:
         raise VatError(path, f"not a {what} file (no '{key}' field)")
@@ -191,7 +200,7 @@ def _require(doc, path, key: str, kind: type, what: str):
 def read_models(root) -> dict:
     """``models.json``: ``{"kind", "containers": [model, ...]}``."""
     p = workspace(root).models
-    doc = read_json(p, "container models (run vat model first)")
+    doc = _read(p, "model")
     containers = _require(doc, p, "containers", list, "models")
     for i, m in enumerate(containers):
         if not isinstance(m, dict) or not isinstance(m.get("center"), list):
@@ -204,7 +213,7 @@ def read_inventory(path) -> dict:
     p = Path(path)
     if p.is_dir():
         p = workspace(p).inventory
-    doc = read_json(p, "inventory (run vat inventory first)")
+    doc = _read(p, "inventory")
     items = _require(doc, p, "containers", list, "inventory")
     for i, it in enumerate(items):
         if not isinstance(it, dict) or not isinstance(it.get("center"), list) or len(it["center"]) != 3:
@@ -215,11 +224,15 @@ def read_inventory(path) -> dict:
 def read_cloud_index(root) -> dict:
     """``clouds/index.json``'s ``tracks``: track name -> {"file", ...}."""
     p = workspace(root).cloud_index
-    doc = read_json(p, "cloud index (run vat reconstruct first)")
+    doc = _read(p, "reconstruct")
     tracks = _require(doc, p, "tracks", dict, "cloud index")
     for name, meta in tracks.items():
         if not isinstance(meta, dict) or not isinstance(meta.get("file"), str):
             raise VatError(f"{p}: tracks.{name}", "needs a 'file' naming the track's PLY")
+        if not isinstance(meta.get("camera"), str) or not isinstance(meta.get("track_id"), int):
+            raise VatError(f"{p}: tracks.{name}", "needs its 'camera' (c0..c4) and integer 'track_id'")
+        if not (p.parent / meta["file"]).is_file():
+            raise VatError(f"{p}: tracks.{name}", f"its cloud {meta['file']} is missing from {p.parent}")
     return tracks
 
 
@@ -228,7 +241,7 @@ def read_identities(path) -> list[dict]:
     p = Path(path)
     if not p.exists():
         return []
-    doc = read_json(p, "identities")
+    doc = _read(p, "identify")
     rows = _require(doc, p, "tracks", list, "identities")
     for i, r in enumerate(rows):
         if not isinstance(r, dict):

@@ -1,7 +1,6 @@
 """The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +9,7 @@ from ..config import ModelConfig
 from ..errors import VatError
 from ..geometry import invert_T
 from ..io import read_cloud_ply, write_json
+from ..workspace import Workspace, read_cloud_index, read_identities
 from .clouds import Observation, TrackCloud
 from .cuboid import fit_cuboid
 from .merge import _absorb_supported, _drop_non_containers, _separate, _size_hint, group_tracks, seen_apart
@@ -27,12 +27,9 @@ def _ground_z(survey) -> float:
 def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
     """Track clouds from ``clouds/`` with their observations from the tracks and survey."""
     from ..mot import read_mot
-    ws = Path(workspace)
-    index_path = ws / "clouds" / "index.json"
-    if not index_path.is_file():
-        raise VatError(index_path, "not found: run `vat reconstruct` first")
-    index = json.loads(index_path.read_text())["tracks"]
-    tdir = Path(tracks_dir) if tracks_dir else ws / "tracks"
+    ws = Workspace(workspace)
+    index = read_cloud_index(ws)
+    tdir = Path(tracks_dir) if tracks_dir else ws.tracks
     rows = {}
     for cam in survey.cameras:
         p = tdir / f"{cam}.txt"
@@ -41,7 +38,7 @@ def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
     frames = {f.index: f for f in survey.frames}
     out = []
     for name, meta in sorted(index.items()):
-        cl = read_cloud_ply(ws / "clouds" / meta["file"])
+        cl = read_cloud_ply(ws.clouds / meta["file"])
         cam, tid = meta["camera"], int(meta["track_id"])
         obs, fr = [], []
         r = rows.get(cam)
@@ -61,14 +58,10 @@ def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
 
 def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
     """Per-track tag IDs and ISO codes from the identify stage's ``tags.json``/``codes.json``."""
-    ws = Path(workspace)
+    ws = Workspace(workspace)
     by_name = {t.name: t for t in tracks}
-    for fname, key, attr in (("tags.json", "tag_id", "tag_id"), ("codes.json", "code", "iso_code")):
-        p = ws / fname
-        if not p.is_file():
-            continue
-        doc = json.loads(p.read_text())
-        for tr in doc.get("tracks", []):
+    for path, key, attr in ((ws.tags, "tag_id", "tag_id"), (ws.codes, "code", "iso_code")):
+        for tr in read_identities(path):
             t = by_name.get(tr.get("track"))
             if t is None:
                 continue
@@ -168,5 +161,5 @@ def model_workspace(workspace, cfg: ModelConfig | None = None, log=print, tracks
     models = build_models(tracks, _ground_z(survey), cfg, log=log)
     for i, m in enumerate(models):
         m["id"] = f"V{i + 1:03d}"
-    write_json(ws / "models.json", {"kind": cfg.kind, "containers": models})
+    write_json(Workspace(ws).models, {"kind": cfg.kind, "containers": models})
     return models

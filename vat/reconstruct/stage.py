@@ -20,6 +20,7 @@ from .features import ImageData, extract_features
 from .matching import _cross_track_pairs, intra_track_pairs, match_pair
 from .occluders import _filter_occluders, _point_tracks
 from .rig import build_rig_reconstruction
+from ..workspace import Workspace
 from .triangulate import build_feature_tracks, triangulate
 
 OPTIONS = ("box_margin", "max_crop_side", "max_features", "far_offsets", "cross_views", "cross_min_frac",
@@ -71,7 +72,7 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     t_all = time.perf_counter()
     survey = load_survey(ws)
     refine, prior_sigma = resolve_ba_refine(cfg, survey)  # fails before the slow steps on a bad setting
-    tdir = Path(tracks_dir) if tracks_dir is not None else ws / "tracks"
+    tdir = Path(tracks_dir) if tracks_dir is not None else Workspace(ws).tracks
     mot = load_tracks(survey, tdir, log)
 
     rec, image_ids, cam_ids = build_rig_reconstruction(survey, opts["ref_sensor"])
@@ -119,10 +120,10 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
                                      **{k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()}},
         "points_per_track": {_track_name(k): n for k, n in sorted(per_track.items())},
     }
-    _write_sparse(ws / "sparse", rec, links, point_tracks, summary)
-    n_clouds = _write_clouds(ws / "clouds", rec, point_tracks)
-    summary["sparse"] = str(ws / "sparse")
-    summary["clouds"] = str(ws / "clouds")
+    _write_sparse(Workspace(ws).sparse, rec, links, point_tracks, summary)
+    n_clouds = _write_clouds(Workspace(ws).clouds, rec, point_tracks)
+    summary["sparse"] = str(Workspace(ws).sparse)
+    summary["clouds"] = str(Workspace(ws).clouds)
     summary["track_links"] = links
     log(f"reconstruct: wrote {ws / 'sparse'} and {ws / 'clouds'} ({n_clouds} track clouds, "
         f"{sum(1 for l in links if l['cross_camera'])} cross-camera links) in {timings['total']:.1f} s")

@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import VatError
 from ..mot import read_mot, write_mot
+from ..workspace import Workspace
 from .sort import IdAllocator
 
 
@@ -52,7 +53,7 @@ def import_tracks(workspace, src, fmt: str = "mot", label: str | None = None, lo
         raise VatError(src, "tracks to import not found")
     cams = list(CAMERA_NAMES)
     n_frames = None
-    if (workspace / "survey").is_dir():
+    if Workspace(workspace).survey.is_dir():
         survey = load_survey(workspace, check_images=False)
         cams = list(survey.cameras)
         n_frames = {f.index + 1 for f in survey.frames}
@@ -96,7 +97,7 @@ def import_tracks(workspace, src, fmt: str = "mot", label: str | None = None, lo
         log(f"track: no tracks for {', '.join(missing)} in {src}: written empty")
     for cam in missing:
         out_rows[cam] = np.empty((0, 10))
-    out_dir = Path(tracks_dir) if tracks_dir else workspace / "tracks"
+    out_dir = Path(tracks_dir) if tracks_dir else Workspace(workspace).tracks
     with atomic_dir(out_dir) as tmp:
         for cam, rows in out_rows.items():
             write_mot(tmp / f"{cam}.txt", rows)

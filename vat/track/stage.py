@@ -10,6 +10,7 @@ from ..config import TrackConfig
 from ..errors import VatError
 from ..mot import write_mot
 from .ego import EgoSortTracker
+from ..workspace import Workspace
 from .sort import IdAllocator, SortTracker
 
 TRACKERS = ("ego", "sort")
@@ -141,7 +142,7 @@ def track_workspace(workspace, cfg: TrackConfig | None = None, log=print, detect
         raise VatError("track.tracker", f"unknown tracker {cfg.tracker!r} (known: {', '.join(TRACKERS)})")
     workspace = Path(workspace)
     survey = load_survey(workspace, check_images=False)
-    det_dir = Path(detections_dir) if detections_dir else workspace / "detections"
+    det_dir = Path(detections_dir) if detections_dir else Workspace(workspace).detections
     if not det_dir.is_dir():
         raise VatError(det_dir, "no detections folder (run `vat detect` first)")
     dets = {}
@@ -154,7 +155,7 @@ def track_workspace(workspace, cfg: TrackConfig | None = None, log=print, detect
         else:
             dets[cam] = {}
     ids = IdAllocator()
-    out_dir = Path(tracks_dir) if tracks_dir else workspace / "tracks"
+    out_dir = Path(tracks_dir) if tracks_dir else Workspace(workspace).tracks
     summary = {"tracker": cfg.tracker, "iou_min": cfg.iou_min, "min_hits": cfg.min_hits,
                "max_age": cfg.max_age, "time_scaled": bool(time_scaled),
                "ego_depth": bool(ego_depth) if cfg.tracker == "ego" else None,
