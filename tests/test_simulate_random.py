@@ -27,6 +27,11 @@ def test_same_seed_same_yard(draws):
     short = random_scene(3, image_factor=0.5, length=10)
     assert short["weather"] == draws[3]["weather"] and short["cameras"] == draws[3]["cameras"]
     assert short["image_scale"] == pytest.approx(draws[3]["image_scale"] / 2)
+    for s in (5, 11):  # without stacks: the same yard less its upper boxes
+        flat, full = random_scene(s, stacks=False), draws[s]
+        assert any("on" in c for c in full["containers"])
+        assert flat["containers"] == [c for c in full["containers"] if "on" not in c]
+        assert flat["occluders"] == full["occluders"] and flat["cameras"] == full["cameras"]
 
 
 def _distance_to(c, points):

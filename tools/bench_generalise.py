@@ -20,9 +20,12 @@ shortens the lane to 10 m: much faster, for checking that the benchmark runs; th
 that count are those at ``--scale 1`` with the drawn lengths.  A yard's workspace is reused
 when its ``truth/scene.yaml`` is the same draw (delete DIR to start afresh).
 
-Limits of the scoring: ``vat evaluate`` matches models to containers in the ground plane,
-so a stacked container and the one under it share a footprint and a model can count for
-either; the yards with stacks say so in their ``layout`` column.
+The yards are drawn without stacks unless ``--stacks`` is given (the rest of each yard is
+the same either way): ``vat evaluate`` matches models to containers in the ground plane,
+where a stacked container and the one under it share a footprint, so the upper one can
+never count as localized and a model of it counts as a duplicate (DM).  Stacks are in the
+simulator (``vat simulate --random SEED`` draws them) for the modelling work; score them
+when evaluate matches in 3D.
 """
 from __future__ import annotations
 
@@ -45,11 +48,12 @@ def _vat() -> list[str]:
                                                                   "sys.exit(main(sys.argv[1:]))"]
 
 
-def simulate_yard(seed: int, ws: Path, scale: float, length: float | None, workers: int | None) -> dict:
+def simulate_yard(seed: int, ws: Path, scale: float, length: float | None, workers: int | None,
+                  stacks: bool = False) -> dict:
     """The randomised yard of ``seed`` in ``ws`` (rendered unless the same draw is there)."""
     from vat.simulate import simulate
     from vat.simulate.random_yard import random_scene, write_scene_yaml
-    doc = random_scene(seed, image_factor=scale, length=length)
+    doc = random_scene(seed, image_factor=scale, length=length, stacks=stacks)
     have = ws / "truth" / "scene.yaml"
     if have.is_file():
         tmp = ws / ".bench_scene.yaml"
@@ -138,6 +142,8 @@ def main():
                     help=f"the first yard's seed (default {DEFAULT_FIRST_SEED}: seeds never tuned on)")
     ap.add_argument("--scale", type=float, default=1.0, help="multiplies the drawn image size (0.5: quick runs)")
     ap.add_argument("--length", type=float, default=None, help="lane length (m) instead of the drawn 18-32 m")
+    ap.add_argument("--stacks", action="store_true",
+                    help="keep the drawn stacks (scored in the ground plane: see above)")
     ap.add_argument("--workdir", default="/tmp/vat-generalise", help="where the yards' workspaces go")
     ap.add_argument("--workers", type=int, default=None, help="render processes")
     ap.add_argument("--config", default=None, help="vat run's preset")
@@ -151,7 +157,7 @@ def main():
         ws = workdir / f"yard_{seed}"
         log = workdir / f"yard_{seed}.log"
         t0 = time.time()
-        doc = simulate_yard(seed, ws, args.scale, args.length, args.workers)
+        doc = simulate_yard(seed, ws, args.scale, args.length, args.workers, args.stacks)
         t_sim = time.time() - t0
         stage = "run"
         rc = run_vat(["run", str(ws)] + opts, log)
@@ -168,7 +174,7 @@ def main():
               f"run and evaluated in {time.time() - t0 - t_sim:.0f} s", flush=True)
     print()
     tot = print_table(rows, failed)
-    out = {"first_seed": args.first_seed, "n": args.n, "scale": args.scale, "length": args.length,
+    out = {"first_seed": args.first_seed, "n": args.n, "scale": args.scale, "length": args.length, "stacks": args.stacks,
            "yards": rows, "failed": failed, "total": tot}
     (workdir / "bench_generalise.json").write_text(json.dumps(out, indent=1))
     print(f"wrote {workdir / 'bench_generalise.json'}")

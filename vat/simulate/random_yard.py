@@ -187,11 +187,12 @@ def _lane_face(yaw: float, side: int) -> str:
     return max(normals, key=lambda f: float(np.dot(normals[f], to_lane)))
 
 
-def random_scene(seed: int, image_factor: float = 1.0, length: float | None = None) -> dict:
+def random_scene(seed: int, image_factor: float = 1.0, length: float | None = None, stacks: bool = True) -> dict:
     """A randomised yard drawn from ``seed``, as a scene mapping (see the module docstring).
 
     ``image_factor`` multiplies the drawn image size (0.5: half the resolution, for quick
-    runs); ``length`` (m) replaces the drawn lane length (short routes for quick runs)."""
+    runs); ``length`` (m) replaces the drawn lane length (short routes for quick runs);
+    ``stacks=False`` leaves the stacked containers out (everything else drawn the same)."""
     # Independent streams: the survey's conditions do not change with the layout (a
     # shorter ``length`` keeps the weather, the cameras and the lane's heading).
     rng_s, rng = np.random.default_rng([seed, 0]), np.random.default_rng([seed, 1])
@@ -323,6 +324,8 @@ def random_scene(seed: int, image_factor: float = 1.0, length: float | None = No
     out = []
     for c in containers:
         out.append(_ordered(place(c)))
+    if not stacks:
+        stacked = []
     for b, top in stacked:
         shift = top.pop("_shift", None)
         if shift is not None:
