@@ -30,6 +30,8 @@ def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
     ws = Workspace(workspace)
     index = read_cloud_index(ws)
     tdir = Path(tracks_dir) if tracks_dir else ws.tracks
+    if not tdir.is_dir():
+        raise VatError(tdir, "tracks folder not found (the tracks the clouds were made from, one cN.txt per camera)")
     rows = {}
     for cam in survey.cameras:
         p = tdir / f"{cam}.txt"
