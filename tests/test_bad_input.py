@@ -253,3 +253,21 @@ def test_kill_minus_9_at_two_points_then_resume_gives_the_same_inventory(tiny_wo
     assert not [p for p in killed.rglob(".*.tmp*")]
     inv = json.loads((killed / "inventory.json").read_text())
     assert inv["count"] == 2
+
+
+@pytest.mark.parametrize("errno_, words", [(13, "permission denied (check the permissions"),
+                                           (30, "read-only file system (the disk is read-only"),
+                                           (28, "no space left on device (the disk is full")])
+def test_file_system_refusals_are_one_line(finished, tmp_path, capsys, monkeypatch, errno_, words):
+    """What the file system refuses (as a non-root user on a read-only or full disk would
+    meet it) comes out as one line naming the path, with what to do."""
+    import tempfile
+    ws = tmp_path / "ws"
+    shutil.copytree(finished, ws, symlinks=True)
+
+    def refuse(*a, dir=None, **k):
+        raise OSError(errno_, os.strerror(errno_), str(dir))
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    assert main(["inventory", str(ws)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"vat: error: {ws}: ") and words in err, err
