@@ -331,14 +331,17 @@ def test_bad_bag_leaves_an_existing_empty_folder_empty_and_refuses_a_full_one(tm
 # ------------------------------------------------------------------ the pipeline
 
 
-@pytest.mark.slow
 def test_pipeline_gives_the_same_inventory(tiny_workspace, orig, tmp_path):
+    """The whole pipeline on the imported survey and on the original (OCR off, to keep it
+    short enough for every test run: codes come from the same image boxes either way)."""
     import json
     from vat.pipeline import run
     a = original_without_dropped_image(tiny_workspace, tmp_path / "orig")
     import_rosbag(spot_bag(orig, tmp_path / "b", "mcap"), tmp_path / "imp", log=lambda m: None)
-    run(a, log=lambda m: None)
-    run(tmp_path / "imp", log=lambda m: None)
+    from vat.config import load_config
+    cfg = load_config(overrides=["identify.read_codes=false"])
+    run(a, cfg, log=lambda m: None)
+    run(tmp_path / "imp", cfg, log=lambda m: None)
     _assert_same_inventory(json.loads((a / "inventory.json").read_text()),
                            json.loads((tmp_path / "imp" / "inventory.json").read_text()))
 

@@ -213,8 +213,9 @@ def test_good_file_then_bad_file_leaves_nothing(tmp_path):
     assert not (tmp_path / "ws").exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
-@pytest.mark.slow
 def test_pipeline_gives_the_same_inventory(tiny_workspace, orig, tmp_path):
+    """The whole pipeline on the imported survey and on the original (OCR off, to keep it
+    short enough for every test run: codes come from the same image boxes either way)."""
     from test_import_rosbag import DROP as BAG_DROP, _assert_same_inventory, original_without_dropped_image
     from vat.pipeline import run
     assert BAG_DROP == DROP
@@ -222,7 +223,9 @@ def test_pipeline_gives_the_same_inventory(tiny_workspace, orig, tmp_path):
     # JPEG only: the original's own bytes (a RAW image saved as PNG is the same pixels, but the
     # pipeline's greyscale reads of a JPEG and of a PNG differ by a grey level here and there)
     import_spot(spot_folder(orig, tmp_path / "capture", raw=False), tmp_path / "imp", log=lambda m: None)
-    run(a, log=lambda m: None)
-    run(tmp_path / "imp", log=lambda m: None)
+    from vat.config import load_config
+    cfg = load_config(overrides=["identify.read_codes=false"])
+    run(a, cfg, log=lambda m: None)
+    run(tmp_path / "imp", cfg, log=lambda m: None)
     _assert_same_inventory(json.loads((a / "inventory.json").read_text()),
                            json.loads((tmp_path / "imp" / "inventory.json").read_text()))
