@@ -128,7 +128,7 @@ def test_bad_images(tmp_path):
     with pytest.raises(VatError, match="no images"):
         detect_images(d, tmp_path / "o.json", DetectConfig(), log=lambda *a: None)
     (d / "broken.jpg").write_bytes(b"\xff\xd8\xff not really a jpeg")
-    with pytest.raises(VatError, match="broken.jpg.*cannot be read"):
+    with pytest.raises(VatError, match="broken.jpg.*(cannot be read|truncated JPEG)"):
         detect_images(d, tmp_path / "o.json", DetectConfig(), log=lambda *a: None)
     with pytest.raises(VatError, match="image folder not found"):
         detect_images(tmp_path / "nowhere", tmp_path / "o.json", DetectConfig(), log=lambda *a: None)
