@@ -192,7 +192,8 @@ def _survey_copy(src: Path, dst: Path, drop=()):
     """A copy of a workspace's survey (images linked), with ``drop`` (frame, camera) images
     removed from frames.csv."""
     (dst / "survey").mkdir(parents=True)
-    shutil.copy(src / "survey" / "rig.yaml", dst / "survey" / "rig.yaml")
+    # the images stay where they are: the rig says so (vat refuses images outside survey/ otherwise)
+    (dst / "survey" / "rig.yaml").write_text((src / "survey" / "rig.yaml").read_text() + "allow_outside_images: true\n")
     (dst / "survey" / "images").symlink_to(src / "survey" / "images")
     lines = (src / "survey" / "frames.csv").read_text().splitlines()
     head = lines[0].split(",")

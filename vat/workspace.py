@@ -69,7 +69,7 @@ class Stage:
 STAGES = (
     Stage("undistort", "vat.undistort:undistort_workspace", (), (SURVEY,), (UNDISTORTED,), "undistort",
           ("undistort.py",)),
-    Stage("detect", "vat.detect:detect_workspace", (), (SURVEY,), (DETECTIONS,), "detect", ("detect",)),
+    Stage("detect", "vat.detect:detect_workspace", (), (SURVEY,), (DETECTIONS,), "detect", ("detect", "undistort.py")),
     Stage("track", "vat.track:track_workspace", ("detect",), (DETECTIONS,), (TRACKS,), "track", ("track",)),
     Stage("identify", "vat.identify:identify_workspace", ("track",), (TRACKS,), (TAGS,), "identify",
           ("identify.py", "tags.py", "codes.py")),
@@ -81,6 +81,8 @@ STAGES = (
           None, ("inventory.py",)),
 )
 STAGE_BY_NAME = {s.name: s for s in STAGES}
+SHARED_CODE = ("geometry.py", "io.py", "images.py", "survey.py", "mot.py", "iso6346.py", "unionfind.py")
+"""Modules every stage runs code from: part of every stage's code version."""
 PIPELINE = ("detect", "track", "identify", "reconstruct", "model", "inventory")
 """What ``vat run`` runs.  ``undistort`` is not in it: the detector undistorts in memory
 when ``detect.image`` asks for it, so the pinhole images on disk are for people and other
@@ -271,7 +273,7 @@ def code_version(stage: Stage, cfg=None) -> str:
     """Hash of the stage's source files (and, for detect, of the model file it runs)."""
     from . import __version__
     files = []
-    for rel in stage.code:
+    for rel in stage.code + SHARED_CODE:
         p = VAT_DIR / rel
         if not p.exists() and not p.suffix:
             p = p.with_suffix(".py")  # a stage module not (yet) a package
