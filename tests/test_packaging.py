@@ -38,8 +38,9 @@ def test_a_wheel_runs_outside_the_checkout(tmp_path):
         shutil.copy(REPO / name, src / name)
     shutil.copytree(REPO / "vat", src / "vat", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copytree(REPO / "configs", src / "configs")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
-                    str(tmp_path / "dist"), str(src)], check=True, capture_output=True)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
+                        str(tmp_path / "dist"), str(src)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
     wheel = next((tmp_path / "dist").glob("vat-*.whl"))
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(site), str(wheel)],
