@@ -238,6 +238,20 @@ def read_cloud_index(root) -> dict:
     return tracks
 
 
+def read_tracks(tracks_dir, cameras, require_any: bool = True) -> dict:
+    """Per camera the MOTChallenge rows (frame, id, x, y, w, h, ...) of ``tracks_dir/cN.txt``
+    (:func:`vat.mot.read_mot`); cameras without a file are absent.  VatError when the folder
+    is missing, or (``require_any``) holds no file for any of ``cameras``."""
+    from .mot import read_mot
+    tracks_dir = Path(tracks_dir)
+    if not tracks_dir.is_dir():
+        raise VatError(tracks_dir, "tracks folder not found (expected one MOTChallenge file per camera, c0.txt ...)")
+    out = {cam: read_mot(tracks_dir / f"{cam}.txt") for cam in cameras if (tracks_dir / f"{cam}.txt").is_file()}
+    if require_any and not out:
+        raise VatError(tracks_dir, f"no track files for the rig's cameras ({', '.join(f'{c}.txt' for c in cameras)})")
+    return out
+
+
 def read_identities(path) -> list[dict]:
     """``tags.json`` or ``codes.json``'s per-track rows (an empty list when absent)."""
     p = Path(path)

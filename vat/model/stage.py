@@ -9,7 +9,7 @@ from ..config import ModelConfig
 from ..errors import VatError
 from ..geometry import invert_T
 from ..io import read_cloud_ply, write_json
-from ..workspace import Workspace, read_cloud_index, read_identities
+from ..workspace import Workspace, read_cloud_index, read_identities, read_tracks
 from .clouds import Observation, TrackCloud
 from .cuboid import fit_cuboid
 from .merge import _absorb_supported, _drop_non_containers, _separate, _size_hint, group_tracks, seen_apart
@@ -26,17 +26,9 @@ def _ground_z(survey) -> float:
 
 def load_track_clouds(workspace, survey, tracks_dir=None) -> list[TrackCloud]:
     """Track clouds from ``clouds/`` with their observations from the tracks and survey."""
-    from ..mot import read_mot
     ws = Workspace(workspace)
     index = read_cloud_index(ws)
-    tdir = Path(tracks_dir) if tracks_dir else ws.tracks
-    if not tdir.is_dir():
-        raise VatError(tdir, "tracks folder not found (the tracks the clouds were made from, one cN.txt per camera)")
-    rows = {}
-    for cam in survey.cameras:
-        p = tdir / f"{cam}.txt"
-        if p.is_file():
-            rows[cam] = read_mot(p)
+    rows = read_tracks(Path(tracks_dir) if tracks_dir else ws.tracks, survey.cameras, require_any=False)
     frames = {f.index: f for f in survey.frames}
     out = []
     for name, meta in sorted(index.items()):

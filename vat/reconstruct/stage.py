@@ -10,17 +10,15 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ReconstructConfig
-from ..errors import VatError
 from ..geometry import camera_model_name, invert_T
 from ..io import atomic_dir, write_cloud_ply, write_json
-from ..mot import read_mot
 from ..survey import Survey, load_survey
 from .bundle import bundle_adjust, resolve_ba_refine
 from .features import ImageData, extract_features
 from .matching import _cross_track_pairs, intra_track_pairs, match_pair
 from .occluders import _filter_occluders, _point_tracks
 from .rig import build_rig_reconstruction
-from ..workspace import Workspace
+from ..workspace import Workspace, read_tracks
 from .triangulate import build_feature_tracks, triangulate
 
 OPTIONS = ("box_margin", "max_crop_side", "max_features", "far_offsets", "cross_views", "cross_min_frac",
@@ -39,17 +37,7 @@ def _track_name(key) -> str:
 
 def load_tracks(survey: Survey, tracks_dir: Path, log=print) -> dict[str, np.ndarray]:
     """Per camera the MOT rows (frame, id, x, y, w, h, ...) of ``tracks_dir/<cam>.txt``."""
-    tracks_dir = Path(tracks_dir)
-    if not tracks_dir.is_dir():
-        raise VatError(tracks_dir, "tracks folder not found (expected one MOTChallenge file per camera, c0.txt ...)")
-    out = {}
-    for cam in survey.cameras:
-        p = tracks_dir / f"{cam}.txt"
-        if p.is_file():
-            out[cam] = read_mot(p)
-    if not out:
-        raise VatError(tracks_dir, f"no track files for the rig's cameras ({', '.join(f'{c}.txt' for c in survey.cameras)})")
-    return out
+    return read_tracks(tracks_dir, survey.cameras)
 
 
 def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None, log=print, **options) -> dict:
