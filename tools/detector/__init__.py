@@ -10,8 +10,9 @@ One idea per module:
 * :mod:`.data`        the sample mix and the held-out split it honours
 * :mod:`.train`       the training loop (seeded, time-budgeted, periodic checkpoints)
 * :mod:`.export`      ONNX export with the same output contract as ContainerNet
+* :mod:`.compare`     several models scored side by side (surveys with truth, held-out photos)
 
-``python -m tools.detector train|export ...`` (``tools/train_detector.py render`` makes the
+``python -m tools.detector train|export|compare ...`` (``tools/train_detector.py render`` makes the
 simulated views).  Targets, losses, the decoding and the render code are shared with
 ``tools/train_detector.py``, imported here as :data:`td`.
 """

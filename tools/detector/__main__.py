@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import export, train
+from . import compare, export, train
 
 
 def main(argv=None):
@@ -12,8 +12,9 @@ def main(argv=None):
     sub = ap.add_subparsers(dest="cmd", required=True)
     train.add_args(sub.add_parser("train", help="train LiteDet"))
     export.add_args(sub.add_parser("export", help="export a checkpoint to ONNX"))
+    compare.add_args(sub.add_parser("compare", help="score several models side by side"))
     a = ap.parse_args(argv)
-    {"train": train.cmd_train, "export": export.cmd_export}[a.cmd](a)
+    {"train": train.cmd_train, "export": export.cmd_export, "compare": compare.cmd_compare}[a.cmd](a)
 
 
 if __name__ == "__main__":
