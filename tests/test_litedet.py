@@ -64,7 +64,8 @@ def test_shipped_model_runs_with_onnxruntime_alone():
     assert "[1, 3, 320, 320] output0 (1, 5, 1600) yolo 0 {0: 'container'} 320 False" in line, line
 
 
-def test_shipped_model_finds_a_container_through_vat_detect():
+def test_shipped_model_runs_through_vat_detect():
+    """vat.detect reads it as it is (YOLO layout, metadata): sorted boxes above the threshold."""
     from vat.config import DetectConfig
     from vat.detect import Detector
     det = Detector(DetectConfig(model=str(MODEL)))
