@@ -22,7 +22,7 @@ with more container-sized boxes that are not containers, the views mostly aimed 
 
 ``train`` mixes those views (raw fisheye, and undistorted with vat.undistort's default) with
 the real photos of ``yard-photos/train``, holding out every 5th photo by sorted file name
-(:func:`held_out`: never trained on), and trains a small TTFNet/CenterNet-style one-stage
+(:func:`training_split`: never trained on), and trains a small TTFNet/CenterNet-style one-stage
 detector (stride-8 heat map + box distances, GIoU loss) from scratch: stage 1 on
 square crops at the 640-letterbox scale, later stages on whole frames at the letterbox
 scale the model runs at (``--input``: 320 up to stage 5, 384 for stage 6, 448 for stage 7; on a shared
@@ -56,6 +56,7 @@ sys.path.insert(0, str(ROOT))
 
 from vat import iso6346  # noqa: E402
 from vat.errors import VatError  # noqa: E402
+from vat.evaluate_detections import photo_split  # noqa: E402
 from vat.geometry import make_T, rot_x, rot_y, rot_z  # noqa: E402
 from vat.simulate import build_world, labelled_boxes, view_truncation  # noqa: E402
 from vat.simulate.render import Box, render  # noqa: E402
@@ -68,15 +69,16 @@ PHOTOS = Path("/work/shared/data/containers/yard-photos/train")
 SEED = 20260613
 
 
-def held_out(names: list[str]) -> tuple[list[str], list[str]]:
-    """The fixed split of the real photos: sorted by file name, every 5th (index 4, 9, ...)
-    is held out and never trained on."""
-    names = sorted(names)
-    return [n for i, n in enumerate(names) if i % 5 != 4], [n for i, n in enumerate(names) if i % 5 == 4]
-
-
 def photo_list(photos_dir: Path = PHOTOS) -> list[str]:
-    return sorted(p.name for p in Path(photos_dir).glob("*.jpg") if (p.parent / f"{p.stem}__labels.json").is_file())
+    """The labelled photos' names, sorted."""
+    train, held = photo_split(photos_dir)
+    return sorted(train + held)
+
+
+def training_split(photos_dir: Path = PHOTOS) -> tuple[list[str], list[str]]:
+    """(trained on, held out): vat's one split of the photos (:func:`vat.evaluate_detections.photo_split`,
+    every 5th by sorted name held out), the one the scores are taken on."""
+    return photo_split(photos_dir)
 
 
 def photo_boxes(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -778,7 +780,7 @@ def cmd_train(a):
     torch.manual_seed(SEED)
     torch.set_num_threads(a.threads)
     cache = Path(a.cache)
-    train_names, held = held_out(photo_list(Path(a.photos)))
+    train_names, held = training_split(Path(a.photos))
     photos = [Path(a.photos) / n for n in train_names]
     data = Samples(cache, photos, a.undistort_prob, a.input)
     print(f"train: {len(data.sim)} simulated views, {len(photos)} real photos "

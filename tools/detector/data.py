@@ -8,7 +8,7 @@ width, ``frame_canvas``) and *squares* (photos, letterboxed to the square input)
   Spot CAM+ fisheye model (:mod:`.fisheye`);
 * squares: a real photo, or a real photo with simulated containers pasted on.
 
-Real photos are only those :func:`train_detector.held_out` leaves for training (every 5th
+Real photos are only those :func:`train_detector.training_split` leaves for training (every 5th
 by sorted name is held out; :func:`training_photos` is the one place that list is made).
 Every sample then gets scale jitter, a random placement on the canvas, a horizontal flip
 and strong photometric augmentation (:mod:`.photometric`)."""
@@ -30,7 +30,7 @@ SQUARE_MIX = {"photo": 0.65, "photo+sim": 0.35}
 
 def training_photos(photos_dir: Path) -> tuple[list[Path], list[str]]:
     """(photos trained on, names held out)."""
-    train, held = td.held_out(td.photo_list(Path(photos_dir)))
+    train, held = td.training_split(Path(photos_dir))
     return [Path(photos_dir) / n for n in train], held
 
 
