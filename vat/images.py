@@ -3,6 +3,7 @@ a clear error, and the one conversion to 8-bit BGR.  ``vat detect --images``, ``
 and ``vat read-codes`` see the same files in a folder."""
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import cv2
@@ -34,7 +35,7 @@ JPEG_SUFFIXES = (".jpg", ".jpeg")
 
 def header_size(path) -> tuple[int, int] | None:
     """(width, height) from an image file's header (nothing decoded), None when it is not an
-    image PIL knows."""
+    image PIL knows; ``path`` may also be an open binary file (the bytes already read)."""
     import warnings
 
     from PIL import Image, UnidentifiedImageError
@@ -69,7 +70,7 @@ def read_image(path, flags=cv2.IMREAD_COLOR, where: str | None = None) -> np.nda
         raise VatError(path, f"cannot be read ({e.strerror or e}){at}") from None
     if path.suffix.lower() in JPEG_SUFFIXES and data[:2] == b"\xff\xd8" and b"\xff\xd9" not in data[-JPEG_TAIL:]:
         raise VatError(path, f"truncated JPEG (no end-of-image marker): the file was cut short{at}")
-    size = header_size(path)
+    size = header_size(io.BytesIO(data))
     if size and size[0] * size[1] > MAX_PIXELS:
         raise VatError(path, f"claims {size[0]}x{size[1]} pixels, more than vat decodes ({MAX_PIXELS / 1e6:.0f} Mpx): "
                              f"a corrupt or hostile file{at}")

@@ -56,13 +56,12 @@ def run(workspace_dir, cfg: Config | None = None, log=print) -> dict:
     """Run every available stage in order, holding the workspace's lock; returns
     {stage: 'ran' | 'cached' | reason}."""
     ws = workspace(workspace_dir)
-    load_survey(ws.root, check_images=False)  # a wrong folder is named before anything is written to it
+    survey = load_survey(ws.root)  # before the lock: a wrong folder is named before anything is written to it
     with locked(ws):
-        return _run(ws, cfg or Config(), log)
+        return _run(ws, survey, cfg or Config(), log)
 
 
-def _run(ws, cfg: Config, log) -> dict:
-    survey = load_survey(ws.root)
+def _run(ws, survey, cfg: Config, log) -> dict:
     log(f"run: survey {ws.survey}: {len(survey.frames)} frames, {survey.n_images} images, "
         f"cameras {', '.join(survey.cameras)}")
     report = {}

@@ -47,6 +47,7 @@ import yaml
 
 from .errors import VatError
 from .geometry import FisheyeCamera, PinholeCamera, T_from_quat_t, camera_model_name, invert_T, quat_t_from_T
+from .images import header_size
 from .io import atomic_path, read_yaml
 
 CAMERA_NAMES = ("c0", "c1", "c2", "c3", "c4")
@@ -205,13 +206,6 @@ def _pose_sigma(path: Path, doc) -> float | None:
     return float(v)
 
 
-def _image_size(path: Path):
-    """(width, height) from the image's header; a decompression bomb's claimed size then
-    fails the comparison with the rig's, and nothing is decoded."""
-    from .images import header_size
-    return header_size(path)
-
-
 def _inside(path: Path, root: Path) -> bool:
     try:
         path.resolve().relative_to(root)
@@ -304,7 +298,7 @@ def load_frames(path, cameras: dict[str, RigCamera], survey_root: Path, check_im
                     raise VatError(f"{where}: field '{c}'", f"image {p} is a folder, not an image file")
                 if not p.is_file():
                     raise VatError(f"{where}: field '{c}'", f"image {p} not found")
-                size = _image_size(p)
+                size = header_size(p)  # a bomb's claimed size fails the rig comparison, nothing decoded
                 if size is None:
                     raise VatError(f"{where}: field '{c}'", f"image {p} cannot be read as an image")
                 cam = cameras[c].camera
