@@ -870,9 +870,21 @@ def cmd_train(a):
     print(f"train: done, {step} steps, {seen} samples in {info['minutes']:.1f} min -> {ckpt}", flush=True)
 
 
+def save_with_metadata(tmp: Path, out: Path, meta: dict) -> None:
+    """The exported graph at ``tmp`` gets ``meta`` as ONNX metadata (what vat.detect reads:
+    ``vat_layout``, ``vat_container_class``, ``names``, ...), is checked, and replaces ``out``."""
+    import onnx
+    m = onnx.load(str(tmp))
+    for k, v in meta.items():
+        e = m.metadata_props.add()
+        e.key, e.value = k, v
+    onnx.checker.check_model(m)
+    onnx.save(m, str(tmp))
+    os.replace(tmp, out)
+
+
 def cmd_export(a):
     import torch
-    import onnx
     import onnxruntime as ort
     cache = Path(a.cache)
     ck = torch.load(cache / f"{a.name}.pt", map_location="cpu")
@@ -892,16 +904,10 @@ def cmd_export(a):
                       dynamic_axes=None if size else {"images": {2: "height", 3: "width"}, "output0": {2: "anchors"}},
                       dynamo=False)
     # (dynamo=False: the TorchScript exporter gives one plain graph; fixed input size unless --size 0.)
-    m = onnx.load(str(tmp))
-    meta = {"vat_layout": "yolo", "vat_container_class": "0", "vat_input_size": str(size or "dynamic"), "vat_stride": str(STRIDE),
-            "vat_flip_average": str(int(a.flip)), **({"vat_scales": ",".join(map(str, [size] + scales))} if scales else {}),
-            "names": "{0: 'container'}", "description": "vat ContainerNet container detector (tools/train_detector.py)"}
-    for k, v in meta.items():
-        e = m.metadata_props.add()
-        e.key, e.value = k, v
-    onnx.checker.check_model(m)
-    onnx.save(m, str(tmp))
-    os.replace(tmp, out)
+    save_with_metadata(tmp, out, {
+        "vat_layout": "yolo", "vat_container_class": "0", "vat_input_size": str(size or "dynamic"), "vat_stride": str(STRIDE),
+        "vat_flip_average": str(int(a.flip)), **({"vat_scales": ",".join(map(str, [size] + scales))} if scales else {}),
+        "names": "{0: 'container'}", "description": "vat ContainerNet container detector (tools/train_detector.py)"})
     sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     worst_score = worst_box = 0.0
     flips = cells = 0
