@@ -72,6 +72,11 @@ reconstruct:
   # Crops larger than this (px) are downscaled for SIFT; 2000 keeps the Strecha sets' 3072
   # px images within SIFT's useful octaves (docs/reconstruction.md).
   max_crop_side: 2000
+  # SIFT runs on the crops scaled by this (before ``max_crop_side``): 0.5 halves each side,
+  # a quarter of the pixels; OpenCV's SIFT doubles its input for the first octave, so 0.5
+  # still finds keypoints at the image's own resolution (docs/reconstruction.md measures
+  # points and their accuracy against it).
+  crop_scale: 1.0
   # Strongest SIFT keypoints kept per crop (COLMAP's SiftExtraction default is 8192 per
   # whole image; a crop is a fraction of one).
   max_features: 4000
@@ -90,6 +95,10 @@ reconstruct:
   tri_max_error_px: 2.0
   # Scale of the Cauchy loss in bundle adjustment (COLMAP's default loss scale, 1 px).
   ba_loss_scale_px: 1.0
+  # Bundle adjustment stops when an iteration lowers the cost by less than this share of it:
+  # Ceres' own default (COLMAP sets 0, so every solve ran its full 50 or 100 iterations;
+  # docs/reconstruction.md measures what the stop changes).
+  ba_function_tolerance: 1.0e-06
   # Points whose mean reprojection error after bundle adjustment is larger are dropped (the
   # thesis' homography filter's 3 px).
   max_error_px: 3.0
@@ -139,3 +148,10 @@ evaluate:
   match_gate_m: 1.5
   # LAGT: the true tag must lie inside the model, grown by this much.
   tag_tolerance_m: 0.5
+parallel:
+  # Dask worker processes of the local cluster ``vat run`` starts (0: one per core; 1: one,
+  # the baseline of the speed-up). Results do not depend on it.
+  workers: 0
+  # Address of a running Dask scheduler (``tcp://HOST:PORT``) to send the tasks to instead
+  # of a local cluster; its workers must see the workspace at the same path.
+  scheduler: ''

@@ -1,23 +1,28 @@
-"""Benchmark: the whole survey, stage by stage, with peak memory.
+"""Benchmark: the whole survey through ``vat run``, stage by stage, with peak memory.
 
-    .venv/bin/python tools/bench_pipeline.py WORKSPACE [--copy-to DIR] [--repeat-frames 2]
+    .venv/bin/python tools/bench_pipeline.py WORKSPACE [--workers 1,2] [--repeat-frames 2]
 
-Runs every available stage of ``vat run`` on a copy of WORKSPACE's survey (so the source
-stays untouched), in a child process per stage, and prints the wall time and the peak
-resident memory of each stage, the total, and images per second against the robot's
-capture rate (1.7 FPS x 5 cameras = 8.5 images/s).  ``--repeat-frames 2`` first builds a
-survey twice as long (the frames played again, later in time, the same poses) to show
-how the cost grows with the survey's length (each repetition's images are symlinks under
-their own names, ``r<k>_<name>``).
+Runs ``vat run`` on a fresh copy of WORKSPACE's survey (the source stays untouched), one run
+per worker count in ``--workers`` (a local Dask cluster of that many worker processes,
+started once per run, as ``vat run`` does), in a child process, and prints per stage the
+wall time, images per second and the peak resident memory of the run's processes together
+(the ``vat`` process and its Dask workers, sampled every 0.1 s) and of the ``vat`` process
+alone; then the whole run against the robot's capture rate (1.7 FPS x 5 cameras = 8.5
+images/s) and, for several worker counts, the speed-up.  ``--repeat-frames 2`` also runs a
+survey twice as long (the frames played again, later in time, the same poses) with the
+last worker count, to show how time and memory grow with the survey's length (each
+repetition's images are symlinks under their own names, ``r<k>_<name>``).
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -59,55 +64,118 @@ def lengthen(src: Path, dst: Path, times: int) -> None:
         csv.writer(fh).writerows(out)
 
 
-def run_stage(ws: Path, stage: str) -> tuple[float, float]:
-    code = ("import resource; from vat.pipeline import run_stage;"
-            f"run_stage({str(ws)!r}, {stage!r}, log=lambda *a: None);"
-            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
+    """``vat run WS --workers N`` in a child process: per stage seconds (from its log) and
+    peak memory (MB) of its process tree while the stage ran."""
+    import psutil
+    cmd = [sys.executable, "-m", "vat", "run", str(ws), "--workers", str(workers), *extra]
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
-    dt = time.perf_counter() - t0
-    if r.returncode != 0:
-        raise SystemExit(f"stage {stage} failed:\n{r.stderr[-2000:]}")
-    peak_kb = float(r.stdout.strip().splitlines()[-1].split()[1])
-    return dt, peak_kb / 1024.0
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO, bufsize=1)
+    root = psutil.Process(proc.pid)
+    peaks = {"tree": 0.0, "main": 0.0}
+    stage_peak: dict[str, dict] = {}
+    current = {"stage": None}
+    stop = threading.Event()
+
+    def sample():
+        while not stop.is_set():
+            rss = {}
+            try:
+                for p in [root] + root.children(recursive=True):
+                    try:
+                        rss[p.pid] = p.memory_info().rss / 2**20
+                    except psutil.Error:
+                        pass
+            except psutil.Error:
+                pass
+            tree, main = sum(rss.values()), rss.get(root.pid, 0.0)
+            st = current["stage"]
+            if st:
+                d = stage_peak.setdefault(st, {"tree": 0.0, "main": 0.0})
+                d["tree"], d["main"] = max(d["tree"], tree), max(d["main"], main)
+            peaks["tree"], peaks["main"] = max(peaks["tree"], tree), max(peaks["main"], main)
+            stop.wait(0.1)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    seconds, lines = {}, []
+    for line in proc.stdout:
+        line = line.rstrip()
+        lines.append(line)
+        m = re.match(r"run: (\w+) \(.*\) \.\.\.$", line)
+        if m:
+            current["stage"] = m.group(1)
+        m = re.match(r"run: (\w+) done in ([0-9.]+) s", line)
+        if m:
+            seconds[m.group(1)] = float(m.group(2))
+    proc.wait()
+    wall = time.perf_counter() - t0
+    stop.set()
+    th.join()
+    if proc.returncode != 0:
+        raise SystemExit(f"vat run failed ({proc.returncode}):\n" + "\n".join(lines[-30:]))
+    return {"workers": workers, "wall_s": round(wall, 2), "stages": seconds, "stage_peak_mb": stage_peak,
+            "peak_mb": peaks, "log": lines}
+
+
+def fresh_copy(src: Path, dst: Path, times: int) -> None:
+    if dst.exists():
+        shutil.rmtree(dst)
+    if times > 1:
+        lengthen(src, dst, times)
+    else:
+        dst.mkdir(parents=True)
+        (dst / "survey").symlink_to((src / "survey").resolve())
+    if (src / "truth").exists():
+        (dst / "truth").symlink_to((src / "truth").resolve())
+
+
+def print_table(res: dict) -> None:
+    n = res["images"]
+    print(f"\n  workers {res['workers']}, {n} images: `vat run` {res['wall_s']:.1f} s wall "
+          f"({n / res['wall_s']:.2f} images/s; the robot records {CAPTURE_RATE:g} images/s), "
+          f"peak {res['peak_mb']['tree']:.0f} MB all processes, {res['peak_mb']['main']:.0f} MB the vat process")
+    print(f"  {'stage':<12} {'seconds':>8} {'images/s':>9} {'peak MB (all)':>14} {'peak MB (vat)':>14} {'workers':>8}")
+    for st, sec in res["stages"].items():
+        pk = res["stage_peak_mb"].get(st, {"tree": float("nan"), "main": float("nan")})
+        print(f"  {st:<12} {sec:8.1f} {n / max(sec, 1e-9):9.1f} {pk['tree']:14.0f} {pk['main']:14.0f} "
+              f"{res['workers']:>8}")
+    sys.stdout.flush()
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("workspace")
     ap.add_argument("--copy-to", default="/tmp/vat-bench")
-    ap.add_argument("--repeat-frames", type=int, default=1)
+    ap.add_argument("--workers", default="2", help="comma-separated worker counts, one run each (e.g. 1,2)")
+    ap.add_argument("--repeat-frames", type=int, default=1, help="also run a survey this many times as long")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="passed to vat run")
     args = ap.parse_args()
-    from vat.pipeline import PIPELINE, STAGE_BY_NAME, stage_function
     from vat.survey import load_survey
-    src = Path(args.workspace)
-    dst = Path(args.copy_to)
-    if dst.exists():
-        shutil.rmtree(dst)
+    src, dst = Path(args.workspace), Path(args.copy_to)
+    extra = sum((["--set", s] for s in args.set), [])
+    counts = [int(w) for w in args.workers.split(",") if w.strip()]
+    results = []
+    for w in counts:
+        fresh_copy(src, dst, 1)
+        res = run_survey(dst, w, extra)
+        res["images"] = load_survey(dst, check_images=False).n_images
+        print_table(res)
+        results.append(res)
+    for r in results[1:]:
+        print(f"\n  speed-up, {r['workers']} workers against {results[0]['workers']}: "
+              f"{results[0]['wall_s'] / r['wall_s']:.2f}x (whole run)")
     if args.repeat_frames > 1:
-        lengthen(src, dst, args.repeat_frames)
-    else:
-        (dst / "survey").parent.mkdir(parents=True, exist_ok=True)
-        dst.mkdir(exist_ok=True)
-        (dst / "survey").symlink_to((src / "survey").resolve())
-    if (src / "truth").exists():
-        (dst / "truth").symlink_to((src / "truth").resolve())
-    survey = load_survey(dst, check_images=False)
-    n = survey.n_images
-    print(f"bench: {dst}: {len(survey.frames)} frames, {n} images")
-    total = 0.0
-    rows = []
-    for st in (STAGE_BY_NAME[name] for name in PIPELINE):
-        if stage_function(st) is None:
-            print(f"  {st.name:<12} not available")
-            continue
-        dt, peak = run_stage(dst, st.name)
-        total += dt
-        rows.append({"stage": st.name, "seconds": round(dt, 2), "peak_mb": round(peak, 1),
-                     "images_per_s": round(n / dt, 2)})
-        print(f"  {st.name:<12} {dt:8.1f} s  {n / dt:7.2f} images/s  peak {peak:7.0f} MB")
-    print(f"  {'total':<12} {total:8.1f} s  {n / total:7.2f} images/s  (the robot records {CAPTURE_RATE} images/s)")
-    print(json.dumps({"images": n, "frames": len(survey.frames), "stages": rows, "total_s": round(total, 2)}))
+        long = dst.with_name(dst.name + f"-x{args.repeat_frames}")
+        fresh_copy(src, long, args.repeat_frames)
+        res = run_survey(long, counts[-1], extra)
+        res["images"], res["repeat_frames"] = load_survey(long, check_images=False).n_images, args.repeat_frames
+        print_table(res)
+        base = results[-1]
+        print(f"\n  {args.repeat_frames}x the frames: {res['wall_s'] / base['wall_s']:.2f}x the time, "
+              f"peak memory {res['peak_mb']['tree']:.0f} MB against {base['peak_mb']['tree']:.0f} MB (all processes)")
+        results.append(res)
+    print(json.dumps([{k: v for k, v in r.items() if k != "log"} for r in results]))
 
 
 if __name__ == "__main__":

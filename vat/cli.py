@@ -26,7 +26,14 @@ def _log(msg: str) -> None:
 
 def _cfg(args, preset=None):
     from .config import load_config
-    return load_config(preset or getattr(args, "config", None), getattr(args, "set", None))
+    cfg = load_config(preset or getattr(args, "config", None), getattr(args, "set", None))
+    if getattr(args, "dask_workers", None) is not None:
+        if args.dask_workers < 0:
+            raise VatError("--workers", f"must be 0 (one per core) or more, got {args.dask_workers}")
+        cfg.parallel.workers = args.dask_workers
+    if getattr(args, "scheduler", None):
+        cfg.parallel.scheduler = args.scheduler
+    return cfg
 
 
 def _run_stage(args, name: str, cfg=None, tracks_dir=None):
@@ -226,6 +233,12 @@ def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", metavar="PRESET", help="a YAML preset (path or name in configs/); thesis values by default")
     common.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="override one setting, e.g. track.tracker=sort")
+    par = argparse.ArgumentParser(add_help=False)
+    par.add_argument("--workers", type=int, metavar="N", dest="dask_workers",
+                     help="Dask worker processes for the stages' tasks (default: one per core; sets parallel.workers)")
+    par.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                     help="send the tasks to this running Dask scheduler instead of a local cluster "
+                          "(its workers must see the workspace at the same path; sets parallel.scheduler)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     s = sub.add_parser("simulate", parents=[common], help="render a simulated survey with exact ground truth",
@@ -248,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--full", action="store_true", help="decode every image, not just its header")
     s.set_defaults(func=cmd_check)
 
-    s = sub.add_parser("run", parents=[common], help="run all available stages in order, resuming finished work")
+    s = sub.add_parser("run", parents=[common, par], help="run all available stages in order, resuming finished work")
     s.add_argument("workspace")
     s.set_defaults(func=cmd_run)
 
@@ -256,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("workspace")
     s.set_defaults(func=cmd_undistort)
 
-    s = sub.add_parser("detect", parents=[common], help="stage 2: containers detected by the ONNX model",
+    s = sub.add_parser("detect", parents=[common, par], help="stage 2: containers detected by the ONNX model",
                        description="Detect containers in a workspace's images (detections/cN.json, COCO results) "
                                    "or in a folder of plain images (--images DIR --out results.json).")
     s.add_argument("workspace", nargs="?")
@@ -264,7 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="JSON")
     s.set_defaults(func=cmd_detect)
 
-    s = sub.add_parser("track", parents=[common], help="stage 3: per-camera SORT / ego-motion tracking",
+    s = sub.add_parser("track", parents=[common, par], help="stage 3: per-camera SORT / ego-motion tracking",
                        description="Track a workspace's detections per camera (tracker: ego by default, "
                                    "--set track.tracker=sort for the paper's SORT), import tracks made elsewhere "
                                    "(--import), or track a MOTChallenge detection file (--mot-det).")
@@ -277,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--format", choices=["mot", "cvat"], default="mot", help="format of --import")
     s.set_defaults(func=cmd_track)
 
-    s = sub.add_parser("identify", parents=[common], help="stage 4: AprilTags and ISO 6346 codes inside the track boxes")
+    s = sub.add_parser("identify", parents=[common, par], help="stage 4: AprilTags and ISO 6346 codes inside the track boxes")
     s.add_argument("workspace")
     s.add_argument("--tracks", metavar="DIR", help="per-camera tracks (default WORKSPACE/tracks)")
     s.add_argument("--no-codes", action="store_true", help="tags only (OCR takes about a second per box)")
@@ -295,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, metavar="JSON")
     s.set_defaults(func=cmd_read_codes)
 
-    s = sub.add_parser("reconstruct", parents=[common], help="stage 5: masked SIFT triangulated with the known poses (pycolmap)",
+    s = sub.add_parser("reconstruct", parents=[common, par], help="stage 5: masked SIFT triangulated with the known poses (pycolmap)",
                        description="Features inside the track boxes, matched with the known rig poses, triangulated "
                                    "and bundle-adjusted in pycolmap: WORKSPACE/sparse (COLMAP model) and clouds/.")
     s.add_argument("workspace")
@@ -356,7 +369,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mot-res", metavar="RES.txt")
     s.set_defaults(func=cmd_evaluate)
 
-    s = sub.add_parser("demo", parents=[common], help="simulate the thesis' sunny survey once, then run and evaluate it")
+    s = sub.add_parser("demo", parents=[common, par], help="simulate the thesis' sunny survey once, then run and evaluate it")
     s.add_argument("--workspace", default="workspaces/demo", help="where the demo survey goes (default workspaces/demo)")
     s.add_argument("--scene", default="thesis_sunny", help="a scene name in configs/scenes/")
     s.set_defaults(func=cmd_demo)

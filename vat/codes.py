@@ -80,6 +80,10 @@ def ocr_engine():
                 if not path.is_file():
                     raise VatError(path, f"rapidocr's {stage} model is missing from its wheel; reinstall rapidocr")
             params = {"Global.log_level": "error", "Det.limit_type": "max", "Det.limit_side_len": 1920}
+            from .parallel import task_threads
+            if task_threads():  # a Dask worker, one of one per core: one thread
+                params.update({"EngineConfig.onnxruntime.intra_op_num_threads": task_threads(),
+                               "EngineConfig.onnxruntime.inter_op_num_threads": 1})
             params.update({f"{stage}.model_path": str(path) for stage, path in paths.items()})
             _ENGINE = RapidOCR(params=params)
         return _ENGINE

@@ -97,6 +97,11 @@ class ReconstructConfig:
     max_crop_side: int = 2000
     """Crops larger than this (px) are downscaled for SIFT; 2000 keeps the Strecha sets'
     3072 px images within SIFT's useful octaves (docs/reconstruction.md)."""
+    crop_scale: float = 1.0
+    """SIFT runs on the crops scaled by this (before ``max_crop_side``): 0.5 halves each
+    side, a quarter of the pixels; OpenCV's SIFT doubles its input for the first octave, so
+    0.5 still finds keypoints at the image's own resolution (docs/reconstruction.md
+    measures points and their accuracy against it)."""
     max_features: int = 4000
     """Strongest SIFT keypoints kept per crop (COLMAP's SiftExtraction default is 8192 per
     whole image; a crop is a fraction of one)."""
@@ -115,6 +120,10 @@ class ReconstructConfig:
     """RANSAC reprojection threshold of the triangulation (COLMAP's default is 2 px)."""
     ba_loss_scale_px: float = 1.0
     """Scale of the Cauchy loss in bundle adjustment (COLMAP's default loss scale, 1 px)."""
+    ba_function_tolerance: float = 1e-6
+    """Bundle adjustment stops when an iteration lowers the cost by less than this share of
+    it: Ceres' own default (COLMAP sets 0, so every solve ran its full 50 or 100
+    iterations; docs/reconstruction.md measures what the stop changes)."""
     max_error_px: float = 3.0
     """Points whose mean reprojection error after bundle adjustment is larger are dropped
     (the thesis' homography filter's 3 px)."""
@@ -172,6 +181,16 @@ class EvaluateConfig:
 
 
 @dataclass
+class ParallelConfig:
+    workers: int = 0
+    """Dask worker processes of the local cluster ``vat run`` starts (0: one per core; 1:
+    one, the baseline of the speed-up). Results do not depend on it."""
+    scheduler: str = ""
+    """Address of a running Dask scheduler (``tcp://HOST:PORT``) to send the tasks to instead
+    of a local cluster; its workers must see the workspace at the same path."""
+
+
+@dataclass
 class Config:
     undistort: UndistortConfig = field(default_factory=UndistortConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -180,6 +199,7 @@ class Config:
     reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

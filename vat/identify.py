@@ -26,12 +26,19 @@ from .config import IdentifyConfig
 from .io import write_json
 from .iso6346 import SIZE_CLASSES
 from .mot import read_mot
+from .parallel import Workers, chunks, worker_cache
 from .survey import load_survey, read_image
 from .workspace import Workspace
 
 OCR_FRAMES_PER_TRACK = 4
 """OCR reads a track's largest boxes only: the code is legible when the box is big, and
 each OCR pass costs far more than a tag search."""
+
+
+TAG_IMAGES_PER_TASK = 12
+"""Images per tag-search task (about 35 ms an image: a task of a few hundred ms)."""
+OCR_IMAGES_PER_TASK = 2
+"""Images per OCR task (about half a second a box: small tasks share the round evenly)."""
 
 
 CODE_MARK_SHARE = 0.100 / SIZE_CLASSES["20ft"][2]
@@ -65,13 +72,64 @@ def _may_hold_code(box, image_height: int, min_char_px: float) -> bool:
             or y1 <= 1 or y2 >= image_height - 1)
 
 
-def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
+def read_codes_chunk(workspace: str, images: list, margin: float) -> list:
+    """One task: OCR of track boxes, image by image ``[(frame, camera, [(track, box)])]``;
+    returns ``[(track, codes whose centre is in the box)]`` in the same order."""
+    from .codes import read_codes
+    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    frames = {f.index: f for f in survey.frames}
+    out = []
+    for fi, cam, boxes in images:
+        img = read_image(survey, frames[fi], cam)
+        h, w = img.shape[:2]
+        for name, box in boxes:
+            found = read_codes(img, roi=_crop_box(box, margin, w, h))
+            out.append((name, [c for c in found if _centre_in_box(c["box"], box)]))
+    return out
+
+
+def search_tags_chunk(workspace: str, images: list, cfg: IdentifyConfig) -> list:
+    """One task: the AprilTag search in the track boxes of ``images``
+    ``[(frame, camera, [(track, box)])]``; returns the tag detections (dicts as in
+    ``tags.json``) in image then box order, and the number of boxes searched."""
+    from .tags import detect_tags, tag_pose
+    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    frames = {f.index: f for f in survey.frames}
+    detections, n_crops = [], 0
+    for fi, cam, boxes in images:
+        f = frames[fi]
+        rc = survey.cameras[cam]
+        img = read_image(survey, f, cam)
+        h, w = img.shape[:2]
+        for name, box in boxes:
+            x0, y0, x1, y1 = _crop_box(box, cfg.box_margin, w, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            crop = img[y0:y1, x0:x1]
+            n_crops += 1
+            for t in detect_tags(crop, cfg.family):
+                corners = t["corners"] + [x0, y0]
+                if not _centre_in_box(corners, box):
+                    continue  # the margin is for a tag cut by the box edge, not a neighbour's
+                try:
+                    T_camera_tag, err = tag_pose(corners, rc.camera.K, rc.camera.D, cfg.tag_size, fisheye=True)
+                except ValueError:
+                    continue
+                T_vision_tag = f.T_vision_body @ rc.T_body_camera @ T_camera_tag
+                detections.append({"track": name, "frame": fi, "camera": cam, "tag_id": t["id"],
+                                   "corners": corners.round(3).tolist(), "decision_margin": round(t["decision_margin"], 2),
+                                   "reprojection_error_px": round(err, 3),
+                                   "distance_m": round(float(np.linalg.norm(T_camera_tag[:3, 3])), 3),
+                                   "position": T_vision_tag[:3, 3].round(4).tolist()})
+    return detections, n_crops
+
+
+def _read_track_codes(survey, workspace, areas, cfg, workers, log) -> dict[str, list]:
     """OCR of each track's largest boxes (at most ``OCR_FRAMES_PER_TRACK``), biggest first,
     in rounds over all tracks.  A track stops after two boxes when they agree on a code
     (firm: a code read in two frames); otherwise it goes on to its third and fourth box
     (a code is often legible only in some views: on the thesis survey B2's code was read
     in its third and fourth boxes only)."""
-    from .codes import read_codes
     todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]
                    if _may_hold_code(box, survey.cameras[cam].camera.height, cfg.min_code_char_px)]
             for name, lst in areas.items()}
@@ -85,21 +143,26 @@ def _read_track_codes(survey, frames, areas, cfg, log) -> dict[str, list]:
                     if len(rs) == 2 and {r["code"] for r in rs[0]} & {r["code"] for r in rs[1]}}
         jobs = [(boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2])
                 for name, boxes in todo.items() if rnd < len(boxes) and name not in firm]
-        img_key, img = None, None
-        for fi, cam, name, box in sorted(jobs, key=lambda j: (j[0], j[1])):
-            if img_key != (fi, cam):
-                img_key, img = (fi, cam), read_image(survey, frames[fi], cam)
-            h, w = img.shape[:2]
-            found = read_codes(img, roi=_crop_box(box, cfg.box_margin, w, h))
-            readings[name].append([c for c in found if _centre_in_box(c["box"], box)])
-            n_read += 1
+        jobs.sort(key=lambda j: (j[0], j[1]))
+        per_image = defaultdict(list)  # one task per image: the image is decoded once for its boxes
+        for fi, cam, name, box in jobs:
+            per_image[(fi, cam)].append((name, box))
+        keys = sorted(per_image)
+        tasks = [(workspace, [(fi, cam, per_image[(fi, cam)]) for fi, cam in part], cfg.box_margin)
+                 for part in chunks(keys, max(1, -(-len(keys) // OCR_IMAGES_PER_TASK)))]
+        for part in workers.map(read_codes_chunk, tasks, f"identify: OCR round {rnd + 1}",
+                                    sizes=[sum(len(b) for _, _, b in t[1]) for t in tasks], unit="boxes"):
+            for name, found in part:
+                readings[name].append(found)
+                n_read += 1
     log(f"identify: OCR read {n_read} track boxes of {len(todo)} tracks in {time.time() - t0:.0f} s")
     return readings
 
 
 def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, tracks_dir=None,
-                       read_codes_too: bool | None = None) -> dict:
-    from .tags import detect_tags, tag_pose
+                       read_codes_too: bool | None = None, workers: Workers | None = None) -> dict:
+    """The stage (see the module's docstring).  ``workers``: where the image chunks of the
+    tag search and the OCR rounds run (:mod:`vat.parallel`; default here, in order)."""
     cfg = cfg or IdentifyConfig()
     if read_codes_too is None:
         read_codes_too = cfg.read_codes
@@ -120,39 +183,18 @@ def identify_workspace(workspace, cfg: IdentifyConfig | None = None, log=print, 
                 box = (row[2], row[3], row[2] + row[4], row[3] + row[5])
                 by_image[(fi, cam)].append((f"{cam}:{tid}", box))
                 areas[f"{cam}:{tid}"].append((row[4] * row[5], fi, cam, box))
-    detections = []
     t0 = time.time()
-    n_crops = 0
     keys = sorted(by_image)
-    for k, (fi, cam) in enumerate(keys):
-        f = frames[fi]
-        rc = survey.cameras[cam]
-        img = read_image(survey, f, cam)
-        h, w = img.shape[:2]
-        for name, box in by_image[(fi, cam)]:
-            x0, y0, x1, y1 = _crop_box(box, cfg.box_margin, w, h)
-            if x1 - x0 < 8 or y1 - y0 < 8:
-                continue
-            crop = img[y0:y1, x0:x1]
-            n_crops += 1
-            for t in detect_tags(crop, cfg.family):
-                corners = t["corners"] + [x0, y0]
-                if not _centre_in_box(corners, box):
-                    continue  # the margin is for a tag cut by the box edge, not a neighbour's
-                try:
-                    T_camera_tag, err = tag_pose(corners, rc.camera.K, rc.camera.D, cfg.tag_size, fisheye=True)
-                except ValueError:
-                    continue
-                T_vision_tag = f.T_vision_body @ rc.T_body_camera @ T_camera_tag
-                detections.append({"track": name, "frame": fi, "camera": cam, "tag_id": t["id"],
-                                   "corners": corners.round(3).tolist(), "decision_margin": round(t["decision_margin"], 2),
-                                   "reprojection_error_px": round(err, 3),
-                                   "distance_m": round(float(np.linalg.norm(T_camera_tag[:3, 3])), 3),
-                                   "position": T_vision_tag[:3, 3].round(4).tolist()})
-        if (k + 1) % max(1, len(keys) // 10) == 0 or k + 1 == len(keys):
-            log(f"identify: {k + 1}/{len(keys)} images, {n_crops} track boxes searched, {len(detections)} tag "
-                f"detections, {time.time() - t0:.0f} s")
-    readings = _read_track_codes(survey, frames, areas, cfg, log) if read_codes_too else {}
+    workers = workers or Workers.here(log)
+    tasks = [(str(ws), [(fi, cam, by_image[(fi, cam)]) for fi, cam in part], cfg)
+             for part in chunks(keys, max(1, -(-len(keys) // TAG_IMAGES_PER_TASK)))]
+    detections, n_crops = [], 0
+    for dets, n in workers.map(search_tags_chunk, tasks, "identify: tag search", sizes=[len(t[1]) for t in tasks], unit="images"):
+        detections += dets
+        n_crops += n
+    log(f"identify: {len(keys)} images, {n_crops} track boxes searched, {len(detections)} tag "
+        f"detections, {time.time() - t0:.0f} s")
+    readings = _read_track_codes(survey, str(ws), areas, cfg, workers, log) if read_codes_too else {}
     tracks = []
     by_track = defaultdict(list)
     for d in detections:

@@ -14,6 +14,7 @@ import importlib.util
 import time
 
 from .config import Config
+from .parallel import workers_for
 from .survey import load_survey
 from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, locked,  # noqa: F401 (STAGES: for tools)
                         read_stamp, stage_stamp, why_stale, workspace, write_stamp)
@@ -27,9 +28,19 @@ def stage_function(stage: Stage):
     return getattr(importlib.import_module(mod), func, None)
 
 
-def _call(stage: Stage, fn, ws, cfg: Config, log, **kwargs):
+def _takes_workers(fn) -> bool:
+    import inspect
+    try:
+        return "workers" in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _call(stage: Stage, fn, ws, cfg: Config, log, workers=None, **kwargs):
     if stage.name == "detect":
         kwargs.setdefault("undistort_cfg", cfg.undistort)
+    if workers is not None and _takes_workers(fn):
+        kwargs["workers"] = workers
     if stage.config_section:
         return fn(ws, getattr(cfg, stage.config_section), log=log, **kwargs)
     return fn(ws, log=log, **kwargs)
@@ -45,9 +56,9 @@ def run_stage(workspace_dir, name: str, cfg: Config | None = None, log=print, ex
     cfg = cfg or Config()
     stage = STAGE_BY_NAME[name]
     stamp = stage_stamp(ws, stage, cfg, external=external_inputs)
-    with locked(ws):
+    with locked(ws), workers_for(cfg.parallel, log) as workers:
         clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
-        out = _call(stage, fn or stage_function(stage), ws.root, cfg, log, **kwargs)
+        out = _call(stage, fn or stage_function(stage), ws.root, cfg, log, workers=workers, **kwargs)
         write_stamp(ws, stamp)
     return out
 
@@ -57,11 +68,12 @@ def run(workspace_dir, cfg: Config | None = None, log=print) -> dict:
     {stage: 'ran' | 'cached' | reason}."""
     ws = workspace(workspace_dir)
     survey = load_survey(ws.root)  # before the lock: a wrong folder is named before anything is written to it
-    with locked(ws):
-        return _run(ws, survey, cfg or Config(), log)
+    cfg = cfg or Config()
+    with locked(ws), workers_for(cfg.parallel, log) as workers:
+        return _run(ws, survey, cfg, log, workers)
 
 
-def _run(ws, survey, cfg: Config, log) -> dict:
+def _run(ws, survey, cfg: Config, log, workers=None) -> dict:
     log(f"run: survey {ws.survey}: {len(survey.frames)} frames, {survey.n_images} images, "
         f"cameras {', '.join(survey.cameras)}")
     report = {}
@@ -90,7 +102,7 @@ def _run(ws, survey, cfg: Config, log) -> dict:
         log(f"run: {name} ({why}) ...")
         clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
         t0 = time.time()
-        _call(stage, fn, ws.root, cfg, log)
+        _call(stage, fn, ws.root, cfg, log, workers=workers)
         write_stamp(ws, stamp)
         report[name] = "ran"
         log(f"run: {name} done in {time.time() - t0:.1f} s")

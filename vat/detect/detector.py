@@ -52,7 +52,9 @@ def model_path(cfg: DetectConfig) -> Path:
 class Detector:
     """One onnxruntime session, reused for every image."""
 
-    def __init__(self, cfg: DetectConfig | None = None):
+    def __init__(self, cfg: DetectConfig | None = None, threads: int = 0):
+        """``threads``: onnxruntime's intra-op threads (0: its default, every core; a Dask
+        worker, one of one per core, uses 1)."""
         import onnxruntime as ort
         self.cfg = cfg = cfg or DetectConfig()
         if not 0.0 <= cfg.score_threshold <= 1.0:
@@ -64,6 +66,9 @@ class Detector:
             raise VatError(path, "detector model not found (detect.model: an ONNX file; empty = the shipped model)")
         opts = ort.SessionOptions()
         opts.log_severity_level = 3
+        if threads > 0:
+            opts.intra_op_num_threads = threads
+            opts.inter_op_num_threads = 1
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own exception types

@@ -24,7 +24,12 @@ from ..io import write_json
 from ..survey import CAMERA_NAMES, image_id, load_survey, read_image
 from ..undistort import undistorter
 from ..workspace import workspace as _workspace
-from .detector import Detector
+from ..parallel import Workers, chunks, task_threads, worker_cache
+from .detector import Detector, model_path
+
+IMAGES_PER_TASK = 20
+"""Images per detect task: enough to make a task's overhead (about 10 ms) small against
+its work (about 25 ms per image), few enough that the workers share the last tasks."""
 
 IMAGE_MODES = ("fisheye", "undistorted")
 DEFAULT_IMAGE_MODE = "fisheye"
@@ -37,13 +42,47 @@ def _xywh(b) -> list[float]:
     return [round(float(b[0]), 2), round(float(b[1]), 2), round(float(b[2] - b[0]), 2), round(float(b[3] - b[1]), 2)]
 
 
+def _detector(cfg: DetectConfig, threads: int) -> Detector:
+    return worker_cache(("detector", str(model_path(cfg)), repr(cfg), threads), lambda: Detector(cfg, threads=threads))
+
+
+def detect_chunk(workspace: str, cfg: DetectConfig, mode: str, undistort_cfg, keys: list):
+    """One task: the detector over the images ``keys`` [(frame index, camera), ...] of the
+    survey; returns ([(frame, camera, [COCO rows])], model seconds)."""
+    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    frames = {f.index: f for f in survey.frames}
+    det = _detector(cfg, task_threads())
+    out, t_model = [], 0.0
+    for fi, cam in keys:
+        frame = frames[fi]
+        img = read_image(survey, frame, cam)
+        und = undistorter(survey.cameras[cam].camera, undistort_cfg) if mode == "undistorted" else None
+        t = time.perf_counter()
+        boxes, scores = det(und.image(img) if und else img, survey.image_path(frame, cam))
+        t_model += time.perf_counter() - t
+        fish = und.boxes_to_fisheye(boxes) if und is not None else boxes
+        rows = []
+        for k in range(len(scores)):
+            if not np.all(np.isfinite(fish[k])):
+                continue
+            r = {"image_id": image_id(fi, cam), "frame": fi, "camera": cam, "file_name": frame.images[cam],
+                 "bbox": _xywh(fish[k])}
+            if und is not None:
+                r["bbox_undistorted"] = _xywh(boxes[k])
+            r.update(score=round(float(scores[k]), 5), category_id=1)
+            rows.append(r)
+        out.append((fi, cam, rows))
+    return out, t_model
+
+
 def detect_workspace(workspace, cfg: DetectConfig | None = None, log=print, image: str | None = None,
-                     undistort_cfg: UndistortConfig | None = None) -> dict:
+                     undistort_cfg: UndistortConfig | None = None, workers: Workers | None = None) -> dict:
     """Run the detector over every survey image; writes ``WORKSPACE/detections/cN.json``.
 
     ``image``: ``"fisheye"`` (default, see DEFAULT_IMAGE_MODE) runs the model on the raw
     image; ``"undistorted"`` on the pinhole image of :mod:`vat.undistort` (``undistort_cfg``),
     and maps the boxes back to fisheye pixels (``bbox``), keeping ``bbox_undistorted``.
+    ``workers``: where the image chunks run (:mod:`vat.parallel`; default: here, in order).
     Returns ``{"images", "detections", "seconds", "ms_per_image", "image": mode}``."""
     cfg = cfg or DetectConfig()
     mode = image or getattr(cfg, "image", "") or DEFAULT_IMAGE_MODE
@@ -51,37 +90,24 @@ def detect_workspace(workspace, cfg: DetectConfig | None = None, log=print, imag
         raise VatError("detect.image", f"{mode!r} is not one of {', '.join(IMAGE_MODES)}")
     workspace = Path(workspace)
     survey = load_survey(workspace)
-    det = Detector(cfg)
+    workers = workers or Workers.here(log)
+    det = Detector(cfg)  # a bad model fails here, before any task is sent
     results = {cam: [] for cam in survey.cameras}
-    total = survey.n_images
+    keys = [(frame.index, cam) for frame in survey.frames for cam in sorted(frame.images)]
+    total = len(keys)
     log(f"detect: {total} images, model {det.path.name} ({det.size[1]}x{det.size[0]}), on {mode} images, "
-        f"score >= {cfg.score_threshold}, NMS IoU {cfg.nms_iou}")
+        f"score >= {cfg.score_threshold}, NMS IoU {cfg.nms_iou}, {workers.n} worker(s)")
+    del det
     t0 = time.time()
+    tasks = [(str(workspace), cfg, mode, undistort_cfg, c) for c in chunks(keys, max(1, -(-total // IMAGES_PER_TASK)))]
     t_model = 0.0
-    done = n_det = 0
-    for frame in survey.frames:
-        for cam, rel in sorted(frame.images.items()):
-            img = read_image(survey, frame, cam)
-            und = undistorter(survey.cameras[cam].camera, undistort_cfg) if mode == "undistorted" else None
-            t = time.perf_counter()
-            boxes, scores = det(und.image(img) if und else img, survey.image_path(frame, cam))
-            t_model += time.perf_counter() - t
-            fish = und.boxes_to_fisheye(boxes) if und is not None else boxes
-            for k in range(len(scores)):
-                if not np.all(np.isfinite(fish[k])):
-                    continue
-                r = {"image_id": image_id(frame.index, cam), "frame": frame.index, "camera": cam, "file_name": rel,
-                     "bbox": _xywh(fish[k])}
-                if und is not None:
-                    r["bbox_undistorted"] = _xywh(boxes[k])
-                r.update(score=round(float(scores[k]), 5), category_id=1)
-                results[cam].append(r)
-                n_det += 1
-            done += 1
-            if done == total or done % max(1, total // 10) == 0:
-                el = time.time() - t0
-                log(f"detect: {done}/{total} images, {n_det} detections, {el:.0f} s elapsed, "
-                    f"about {el / done * (total - done):.0f} s left")
+    n_det = 0
+    for part, t in workers.map(detect_chunk, tasks, "detect", sizes=[len(t[4]) for t in tasks], unit="images"):
+        t_model += t
+        for _, cam, rows in part:
+            results[cam].extend(rows)
+            n_det += len(rows)
+    done = total
     ws = _workspace(workspace)
     out_dir = ws.detections
     for cam in CAMERA_NAMES:

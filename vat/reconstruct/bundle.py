@@ -124,6 +124,7 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
         o.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
         o.ceres.loss_function_scale = float(opts["ba_loss_scale_px"])
         o.ceres.solver_options.max_num_iterations = 50 if not sel else 100
+        o.ceres.solver_options.function_tolerance = float(opts["ba_function_tolerance"])
         return o
 
     def config(sel):

@@ -4,7 +4,6 @@ keypoint belongs to every track whose enlarged box holds it (``ImageData.members
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +26,8 @@ class ImageData:
     rays: np.ndarray = None         # (N, 3) unit rays in the camera frame
     cfw: np.ndarray = None          # 4x4 cam_from_world
     area: float = 1.0               # image width * height, pixels
+    rgb: np.ndarray = None          # (N, 3) uint8 colour at each keypoint (bilinear)
+    ref: tuple = None               # (features task, position in it): where ``desc`` is kept
 
 
 def _enlarge(box, margin, w, h):
@@ -58,58 +59,124 @@ def _merge_rects(rects):
     return rects
 
 
-def extract_features(images: list[ImageData], survey: Survey, opts: dict, log=print):
-    """SIFT on the crops of the enlarged track boxes of every image (RootSIFT descriptors)."""
+def image_features(path, boxes: dict, camera, opts: dict, sift=None, where: str = ""):
+    """SIFT (RootSIFT descriptors) on the crops of one image's enlarged track boxes;
+    returns (xy (N, 2), desc (N, 128) float32, members {track: feature indices}, rays (N, 3),
+    rgb (N, 3) uint8: the colour at each keypoint, for the points' colours)."""
     import cv2
+    sift = sift or cv2.SIFT_create(nfeatures=int(opts["max_features"]))
+    colour = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if colour is None:
+        raise VatError(path, f"cannot be read as an image ({where})")
+    gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+    H, W = gray.shape
+    big = {key: _enlarge(b, opts["box_margin"], W, H) for key, b in boxes.items()}
+    xy_all, desc_all = [], []
+    for r in _merge_rects(list(big.values())):
+        x0, y0 = int(math.floor(r[0])), int(math.floor(r[1]))
+        x1, y1 = int(math.ceil(r[2])) + 1, int(math.ceil(r[3])) + 1
+        crop = gray[y0:y1, x0:x1]
+        if crop.shape[0] < 16 or crop.shape[1] < 16:
+            continue
+        s = min(float(opts["crop_scale"]), opts["max_crop_side"] / max(crop.shape))
+        if s < 1.0:
+            crop = cv2.resize(crop, (max(1, round(crop.shape[1] * s)), max(1, round(crop.shape[0] * s))),
+                              interpolation=cv2.INTER_AREA)
+        kps, desc = sift.detectAndCompute(crop, None)
+        if desc is None or not kps:
+            continue
+        pts = np.array([kp.pt for kp in kps], dtype=np.float64)
+        if s < 1.0:  # pixel centres stay consistent under the resize
+            pts = (pts + 0.5) / s - 0.5
+        xy_all.append(pts + [x0, y0])
+        desc_all.append(desc)
+    if xy_all:
+        xy = np.concatenate(xy_all)
+        desc = np.concatenate(desc_all).astype(np.float32)
+        desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)   # RootSIFT
+        desc = np.sqrt(desc)
+    else:
+        xy, desc = np.empty((0, 2)), np.empty((0, 128), np.float32)
+    members = {}
+    for key, b in big.items():
+        inside = (xy[:, 0] >= b[0]) & (xy[:, 0] <= b[2]) & (xy[:, 1] >= b[1]) & (xy[:, 1] <= b[3])
+        idx = np.nonzero(inside)[0]
+        if len(idx):
+            members[key] = idx
+    rays = camera.unproject(xy) if len(xy) else np.empty((0, 3))
+    return xy, desc, members, rays, _colours_at(colour, xy)
+
+
+def _colours_at(bgr: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """RGB at sub-pixel positions (bilinear; OpenCV pixel convention), uint8 (N, 3)."""
+    import cv2
+    if not len(xy):
+        return np.empty((0, 3), np.uint8)
+    m = xy.astype(np.float32).reshape(-1, 1, 2)
+    c = cv2.remap(bgr, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return c.reshape(-1, 3)[:, ::-1].copy()
+
+
+def _without_descriptors(part: list) -> list:
+    """What the stage's own process needs of a features task's result: no descriptors
+    (they stay on the worker for the matching tasks)."""
+    return [(xy, members, rays, rgb) for xy, _, members, rays, rgb in part]
+
+
+def features_chunk(workspace: str, items: list, opts: dict) -> list:
+    """One task: :func:`image_features` of ``items`` [(path, camera name, boxes, frame)]."""
+    import cv2
+
+    from ..parallel import worker_cache
+    from ..survey import load_survey
+    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
     sift = cv2.SIFT_create(nfeatures=int(opts["max_features"]))
-    t0 = time.perf_counter()
+    return [image_features(path, boxes, survey.cameras[cam].camera, opts, sift, f"frame {fi}, camera {cam}")
+            for path, cam, boxes, fi in items]
+
+
+IMAGES_PER_TASK = 8
+"""Images per features task (about 0.1 s an image)."""
+
+
+def extract_features(images: list[ImageData], survey: Survey, opts: dict, log=print, workers=None,
+                     workspace=None) -> list:
+    """SIFT on the crops of the enlarged track boxes of every image (RootSIFT descriptors),
+    in chunks of images on ``workers`` (:mod:`vat.parallel`; default here, in order).
+    Sets each image's keypoints, rays, members and colours; its descriptors stay where its
+    task ran (``ImageData.ref``: task, position).  Returns the tasks' handles, for
+    :func:`views_from`."""
+    from ..parallel import Workers, chunks
+    workers = workers or Workers.here(log)
     n_with = [im for im in images if im.boxes]
-    for k, im in enumerate(n_with):
-        cam = survey.cameras[im.cam].camera
-        gray = cv2.imread(str(im.path), cv2.IMREAD_GRAYSCALE)
-        if gray is None:
-            raise VatError(im.path, f"cannot be read as an image (frame {im.frame_index}, camera {im.cam})")
-        H, W = gray.shape
-        big = {key: _enlarge(b, opts["box_margin"], W, H) for key, b in im.boxes.items()}
-        xy_all, desc_all = [], []
-        for r in _merge_rects(list(big.values())):
-            x0, y0 = int(math.floor(r[0])), int(math.floor(r[1]))
-            x1, y1 = int(math.ceil(r[2])) + 1, int(math.ceil(r[3])) + 1
-            crop = gray[y0:y1, x0:x1]
-            if crop.shape[0] < 16 or crop.shape[1] < 16:
-                continue
-            s = min(1.0, opts["max_crop_side"] / max(crop.shape))
-            if s < 1.0:
-                crop = cv2.resize(crop, (max(1, round(crop.shape[1] * s)), max(1, round(crop.shape[0] * s))),
-                                  interpolation=cv2.INTER_AREA)
-            kps, desc = sift.detectAndCompute(crop, None)
-            if desc is None or not kps:
-                continue
-            pts = np.array([kp.pt for kp in kps], dtype=np.float64)
-            if s < 1.0:  # pixel centres stay consistent under the resize
-                pts = (pts + 0.5) / s - 0.5
-            xy_all.append(pts + [x0, y0])
-            desc_all.append(desc)
-        if xy_all:
-            xy = np.concatenate(xy_all)
-            desc = np.concatenate(desc_all).astype(np.float32)
-            desc /= np.maximum(desc.sum(axis=1, keepdims=True), 1e-12)   # RootSIFT
-            desc = np.sqrt(desc)
-        else:
-            xy, desc = np.empty((0, 2)), np.empty((0, 128), np.float32)
-        im.xy, im.desc = xy, desc
-        for key, b in big.items():
-            inside = (xy[:, 0] >= b[0]) & (xy[:, 0] <= b[2]) & (xy[:, 1] >= b[1]) & (xy[:, 1] <= b[3])
-            idx = np.nonzero(inside)[0]
-            if len(idx):
-                im.members[key] = idx
-        im.rays = cam.unproject(xy) if len(xy) else np.empty((0, 3))
-        if (k + 1) % 25 == 0 or k + 1 == len(n_with):
-            dt = time.perf_counter() - t0
-            log(f"reconstruct: features {k + 1}/{len(n_with)} images, {dt:.1f} s ({(k + 1) / max(dt, 1e-9):.1f} images/s)")
+    ws = str(workspace if workspace is not None else survey.root.parent)
+    parts = chunks(list(range(len(n_with))), max(1, -(-len(n_with) // IMAGES_PER_TASK)))
+    tasks = [(ws, [(str(n_with[i].path), n_with[i].cam, n_with[i].boxes, n_with[i].frame_index) for i in part], opts)
+             for part in parts]
+    handles = workers.map(features_chunk, tasks, "reconstruct: features", sizes=[len(t[1]) for t in tasks],
+                          unit="images", keep=True)
+    light = workers.map(_without_descriptors, [(h,) for h in handles], "reconstruct: feature positions", final=False)
+    for k, (part, res) in enumerate(zip(parts, light)):
+        for p, (i, (xy, members, rays, rgb)) in enumerate(zip(part, res)):
+            im = n_with[i]
+            im.xy, im.members, im.rays, im.rgb, im.ref = xy, members, rays, rgb, (k, p)
     for im in images:
         if im.xy is None:
-            im.xy, im.desc, im.rays = np.empty((0, 2)), np.empty((0, 128), np.float32), np.empty((0, 3))
+            im.xy, im.rays, im.rgb = np.empty((0, 2)), np.empty((0, 3)), np.empty((0, 3), np.uint8)
+            im.desc = np.empty((0, 128), np.float32)
+    return handles
+
+
+def views_from(spec: dict, results: dict) -> dict:
+    """Inside a matching task: the views ``spec`` {image index: (ImageData without
+    descriptors, (task, position))} with their descriptors from the features tasks'
+    ``results`` {task: result}."""
+    out = {}
+    for li, (v, ref) in spec.items():
+        if ref is not None:
+            v.desc = results[ref[0]][ref[1]][1]
+        out[li] = v
+    return out
 
 
 def _in_sorted(arr, v):

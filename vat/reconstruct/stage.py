@@ -11,18 +11,20 @@ import numpy as np
 
 from ..config import ReconstructConfig
 from ..geometry import camera_model_name, invert_T
+from ..errors import VatError
 from ..io import atomic_dir, write_cloud_ply, write_json
+from ..parallel import Workers, chunks
 from ..survey import Survey, load_survey
 from .bundle import bundle_adjust, resolve_ba_refine
-from .features import ImageData, extract_features
+from .features import ImageData, extract_features, views_from
 from .matching import _cross_track_pairs, intra_track_pairs, match_pair
 from .occluders import _filter_occluders, _point_tracks
 from .rig import build_rig_reconstruction
 from ..workspace import Workspace, read_tracks
 from .triangulate import build_feature_tracks, triangulate
 
-OPTIONS = ("box_margin", "max_crop_side", "max_features", "far_offsets", "cross_views", "cross_min_frac",
-           "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px", "max_error_px", "max_depth_m",
+OPTIONS = ("box_margin", "max_crop_side", "crop_scale", "max_features", "far_offsets", "cross_views", "cross_min_frac",
+           "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px", "ba_function_tolerance", "max_error_px", "max_depth_m",
            "occluder_filter", "occluder_rel_tol", "ba_min_frame_obs", "ba_min_camera_obs",
            "ba_max_rotation_change_deg", "ba_max_position_change_m", "ref_sensor")
 """The ReconstructConfig fields the steps read from the ``opts`` dict (beside the thesis'
@@ -40,12 +42,15 @@ def load_tracks(survey: Survey, tracks_dir: Path, log=print) -> dict[str, np.nda
     return read_tracks(tracks_dir, survey.cameras)
 
 
-def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None, log=print, **options) -> dict:
+def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None, log=print, workers=None,
+                **options) -> dict:
     """Runs the reconstruction stage on ``workspace`` (see the package docstring).
 
     in:  workspace with ``survey/`` and ``tracks/`` (or ``tracks_dir``); cfg (thesis
          defaults); ``options`` override single ReconstructConfig fields (e.g.
-         ``max_crop_side=1600``; benchmarks use it).
+         ``max_crop_side=1600``; benchmarks use it); ``workers``: where the features'
+         image chunks and the matching's pair chunks run (:mod:`vat.parallel`; default
+         here, in order).
     out: ``sparse/`` and ``clouds/`` written atomically; returns a summary dict with
          ``num_points3D``, ``mean_reprojection_error``, ``timings`` (s per step),
          ``track_links`` and the paths.
@@ -55,7 +60,10 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     if unknown:
         raise TypeError(f"reconstruct: unknown option(s) {', '.join(sorted(unknown))}")
     opts = {k: options.get(k, getattr(cfg, k)) for k in OPTIONS}
+    if not 0.0 < float(opts["crop_scale"]) <= 1.0:
+        raise VatError("reconstruct.crop_scale", f"must lie in (0, 1], got {opts['crop_scale']}")
     ws = Path(workspace)
+    workers = workers or Workers.here(log)
     timings = {}
     t_all = time.perf_counter()
     survey = load_survey(ws)
@@ -71,7 +79,7 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
 
     # 1. features
     t0 = time.perf_counter()
-    extract_features(images, survey, opts, log)
+    feats = extract_features(images, survey, opts, log, workers, ws)
     timings["features"] = time.perf_counter() - t0
     n_feat = sum(len(im.xy) for im in images)
     log(f"reconstruct: {n_feat} features in {timings['features']:.1f} s")
@@ -79,7 +87,9 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
 
     # 2. matching and 3. triangulation
     centres = np.array([invert_T(im.cfw)[:3, 3] for im in images])
-    matches, pts = _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, log)
+    matches, pts = _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, workers,
+                                          ws, feats, log)
+    workers.release(feats)
     _add_points(rec, images, pts)
 
     # 4. bundle adjustment (structure only unless cfg.ba_refine says more), then filtering
@@ -90,10 +100,7 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     links, per_track = _track_links(point_tracks)
 
     # write
-    try:
-        rec.extract_colors_for_all_images(str(survey.root))
-    except Exception:  # colours are cosmetic
-        pass
+    _set_colours(rec, images)
     timings["total"] = time.perf_counter() - t_all
     summary = {
         "num_images": len(images), "num_tracks": len(tracks), "num_features": n_feat,
@@ -162,40 +169,78 @@ def _track_views(images) -> dict:
     return tracks
 
 
-def _run_matching(pairs, matches, label, images, survey, cfg, opts, matcher, log=print) -> int:
+PAIRS_PER_TASK = 64
+"""View pairs per matching task (a few ms to tens of ms a pair)."""
+
+
+def match_chunk(workspace: str, pairs: list, spec: dict, results: dict, cfg, opts: dict) -> list:
+    """One task: :func:`match_pair` for ``pairs`` [(image a, image b, track a, track b)],
+    ``spec`` naming those images and ``results`` the features tasks holding their
+    descriptors (see :func:`views_from`); returns the (M, 2) match arrays in order."""
+    import cv2
+
+    from ..parallel import worker_cache
+    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    views = views_from(spec, results)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    return [match_pair(views[a], views[a].members[ka], views[b], views[b].members[kb], survey, cfg, opts, matcher)
+            for a, b, ka, kb in pairs]
+
+
+def _spec_for(images, pairs) -> dict:
+    """The views a matching task needs, without descriptors (the task takes them from the
+    features tasks), with only those tracks' members."""
+    need = defaultdict(set)
+    for a, b, ka, kb in pairs:
+        need[a].add(ka)
+        need[b].add(kb)
+    out = {}
+    for li, keys in need.items():
+        im = images[li]
+        v = ImageData(im.image_id, im.frame_index, im.cam, im.path)
+        v.xy, v.rays, v.cfw, v.area, v.desc = im.xy, im.rays, im.cfw, im.area, im.desc
+        v.members = {k: im.members[k] for k in keys}
+        out[li] = (v, im.ref)
+    return out
+
+
+def _run_matching(pairs, matches, label, images, survey, cfg, opts, workers, workspace, feats, log=print) -> int:
     """Matches the track views of every pair ``(image a, image b, track a, track b)`` into
-    ``matches`` ({(a, b) with a < b: (M, 2) feature indices}); returns the matches added."""
-    t = time.perf_counter()
+    ``matches`` ({(a, b) with a < b: (M, 2) feature indices}), in chunks of pairs on
+    ``workers`` (``feats``: the features tasks' handles); returns the matches added."""
+    parts = chunks(pairs, max(1, -(-len(pairs) // PAIRS_PER_TASK)))
+    tasks = []
+    for part in parts:
+        spec = _spec_for(images, part)
+        tasks.append((str(workspace), part, spec, {r[0]: feats[r[0]] for _, r in spec.values() if r is not None},
+                      cfg, opts))
     n = 0
-    for k, (a, b, ka, kb) in enumerate(pairs):
-        m = match_pair(images[a], images[a].members[ka], images[b], images[b].members[kb],
-                       survey, cfg, opts, matcher)
+    results = [m for part in workers.map(match_chunk, tasks, f"reconstruct: {label}",
+                                         sizes=[len(t[1]) for t in tasks], unit="pairs") for m in part]
+    for (a, b, ka, kb), m in zip(pairs, results):
         if len(m):
             key = (a, b) if a < b else (b, a)
             if a > b:
                 m = m[:, ::-1]
             matches[key] = np.unique(np.concatenate([matches[key], m]), axis=0) if key in matches else m
             n += len(m)
-        if (k + 1) % 200 == 0:
-            log(f"reconstruct: {label} {k + 1}/{len(pairs)} pairs, {time.perf_counter() - t:.1f} s")
     return n
 
 
-def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, log=print):
+def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, workers, workspace,
+                           feats, log=print):
     """Steps 2 and 3: matches within tracks, a first triangulation, from it the pairs across
     tracks and cameras and their matches, then the triangulation of all of them.  Adds the
     steps' times to ``timings``; returns (matches, [(xyz, obs (k, 2)), ...])."""
-    import cv2
     import pycolmap
     pc_cameras = {c: rec.camera(cid) for c, cid in cam_ids.items()}
     rigid = [pycolmap.Rigid3d(im.cfw[:3, :]) for im in images]
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
 
     # 2a. matching within tracks
     t0 = time.perf_counter()
     matches: dict[tuple[int, int], np.ndarray] = {}
     pairs = intra_track_pairs(images, tracks, cfg, opts)
-    n_m = _run_matching(pairs, matches, "matching within tracks", images, survey, cfg, opts, matcher, log)
+    n_m = _run_matching(pairs, matches, "matching within tracks", images, survey, cfg, opts, workers, workspace, feats, log)
     timings["matching"] = time.perf_counter() - t0
     log(f"reconstruct: {len(pairs)} pairs within {len(tracks)} tracks, {n_m} verified matches")
 
@@ -207,7 +252,7 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
     # 2b. cross-camera (and cross-track) pairs
     t0 = time.perf_counter()
     cross = _cross_track_pairs(images, tracks, pts, survey, opts)
-    n_c = _run_matching(cross, matches, "matching across tracks", images, survey, cfg, opts, matcher, log)
+    n_c = _run_matching(cross, matches, "matching across tracks", images, survey, cfg, opts, workers, workspace, feats, log)
     timings["matching"] += time.perf_counter() - t0
     log(f"reconstruct: {len(cross)} cross-track pairs, {n_c} verified matches")
 
@@ -231,6 +276,16 @@ def _add_points(rec, images, pts) -> None:
         for i, f in obs:
             t.add_element(images[i].image_id, int(f))
         rec.add_point3D(X, t)
+
+
+def _set_colours(rec, images) -> None:
+    """Each point's colour: the mean of its observations' colours (bilinear at the
+    keypoints, taken when the features were found: no image is read again)."""
+    by_id = {im.image_id: im for im in images}
+    for pid, p in rec.points3D.items():
+        cols = [by_id[el.image_id].rgb[el.point2D_idx] for el in p.track.elements]
+        if cols:
+            p.color = np.round(np.mean(cols, axis=0)).astype(np.uint8)
 
 
 def _filter_points(rec, images, centres, opts, log=print):

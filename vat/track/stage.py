@@ -112,8 +112,21 @@ def _track_camera(survey, cam: str, dets: dict[int, np.ndarray], cfg: TrackConfi
     return np.array(rows, dtype=np.float64).reshape(-1, 10)
 
 
+def track_camera(workspace: str, cam: str, dets: dict, cfg: TrackConfig, time_scaled: bool, ego_depth: bool):
+    """One task: one camera's tracks, IDs from 1; returns (MOT rows, IDs handed out, seconds)."""
+    import time
+
+    from ..parallel import worker_cache
+    from ..survey import load_survey
+    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    t = time.perf_counter()
+    ids = IdAllocator()
+    rows = _track_camera(survey, cam, dets, cfg, ids, time_scaled, ego_depth)
+    return rows, ids.next_id() - 1, time.perf_counter() - t
+
+
 def track_workspace(workspace, cfg: TrackConfig | None = None, log=print, detections_dir=None,
-                    tracks_dir=None, time_scaled: bool = True, ego_depth: bool = True) -> dict:
+                    tracks_dir=None, time_scaled: bool = True, ego_depth: bool = True, workers=None) -> dict:
     """The tracking stage: per camera, SORT (``cfg.tracker == 'sort'``) or the ego-motion
     tracker (``'ego'``) on the workspace's detections.
 
@@ -130,11 +143,13 @@ def track_workspace(workspace, cfg: TrackConfig | None = None, log=print, detect
          ``tracks/tracking.json`` (settings, counts, time).  Returns that summary.
     Every survey frame is stepped, also those where the camera has no image or no
     detection: the tracks age, and the ego tracker still follows the camera's motion.
+    ``workers``: where the cameras run, one task each (:mod:`vat.parallel`; default here).
     """
     import json
     import time
 
     from ..io import atomic_dir
+    from ..parallel import Workers
     from ..survey import load_survey
 
     cfg = cfg if cfg is not None else TrackConfig()
@@ -154,7 +169,6 @@ def track_workspace(workspace, cfg: TrackConfig | None = None, log=print, detect
             raise VatError(path, f"no detections for camera {cam}, which has images (run `vat detect`)")
         else:
             dets[cam] = {}
-    ids = IdAllocator()
     out_dir = Path(tracks_dir) if tracks_dir else Workspace(workspace).tracks
     summary = {"tracker": cfg.tracker, "iou_min": cfg.iou_min, "min_hits": cfg.min_hits,
                "max_age": cfg.max_age, "time_scaled": bool(time_scaled),
@@ -162,14 +176,19 @@ def track_workspace(workspace, cfg: TrackConfig | None = None, log=print, detect
                "frames": len(survey.frames), "cameras": {}}
     t0 = time.perf_counter()
     results = {}
-    for cam in survey.cameras:
-        tc = time.perf_counter()
-        results[cam] = _track_camera(survey, cam, dets[cam], cfg, ids, time_scaled, ego_depth)
-        rows = results[cam]
+    workers = workers or Workers.here(log)
+    cams = list(survey.cameras)
+    tasks = [(str(workspace), cam, dets[cam], cfg, time_scaled, ego_depth) for cam in cams]
+    first = 1  # IDs unique across the cameras: each camera's block follows the one before
+    for cam, (rows, n_ids, secs) in zip(cams, workers.map(track_camera, tasks, "track", unit="cameras", final=False)):
+        if len(rows):
+            rows[:, 1] += first - 1
+        first += n_ids
+        results[cam] = rows
         summary["cameras"][cam] = {
             "detections": int(sum(len(v) for v in dets[cam].values())),
             "tracks": int(len(np.unique(rows[:, 1]))), "rows": int(len(rows)),
-            "seconds": round(time.perf_counter() - tc, 4)}
+            "seconds": round(secs, 4)}
     seconds = time.perf_counter() - t0
     summary["seconds"] = round(seconds, 4)
     summary["ms_per_frame"] = round(1000 * seconds / max(len(survey.frames), 1), 3)

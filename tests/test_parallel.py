@@ -1,0 +1,139 @@
+"""The stages' tasks on a Dask cluster: the same results as one worker and as no cluster,
+results in order, errors that cross from a worker intact, and a killed worker that neither
+hangs nor corrupts a run."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vat import pipeline
+from vat.config import load_config
+from vat.errors import VatError
+from vat.parallel import Workers, chunks
+
+dd = pytest.importorskip("dask.distributed")
+
+
+@pytest.fixture(scope="module")
+def two_workers():
+    w = Workers(2, log=lambda *a: None)
+    yield w
+    w.close()
+
+
+def _square(x):
+    return x * x
+
+
+def _fail(x):
+    if x == 3:
+        raise VatError(f"item {x}", "refused")
+    return x
+
+
+def _die_once(marker: str, x):
+    """Kills its worker process the first time it runs (the marker file says so)."""
+    if x == 5 and not Path(marker).exists():
+        Path(marker).write_text("killed")
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x + 100
+
+
+def _always_die(x):
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _pid(_):
+    return os.getpid()
+
+
+def _total(parts):
+    return sum(parts)
+
+
+def test_chunks_keep_order_and_cover_everything():
+    seq = list(range(23))
+    for n in (1, 2, 5, 23, 40):
+        parts = chunks(seq, n)
+        assert sum(parts, []) == seq and len(parts) == min(n, 23)
+        assert max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+def test_map_gives_results_in_order_on_two_worker_processes(two_workers):
+    items = [(k,) for k in range(40)]
+    assert two_workers.map(_square, items) == [k * k for k in range(40)]
+    assert two_workers.map(_square, items) == Workers.here().map(_square, items)
+    pids = set(two_workers.map(_pid, [(k,) for k in range(20)]))
+    assert os.getpid() not in pids and len(pids) >= 1 and two_workers.n == 2
+
+
+def test_kept_results_feed_later_tasks_without_coming_back(two_workers):
+    kept = two_workers.map(_square, [(k,) for k in range(6)], keep=True)
+    assert all(hasattr(h, "key") for h in kept)  # futures, not values
+    assert two_workers.map(_total, [(kept[:3],), (kept[3:],)]) == [0 + 1 + 4, 9 + 16 + 25]
+    two_workers.release(kept)
+
+
+def test_a_task_error_crosses_as_the_same_one_line_error(two_workers):
+    with pytest.raises(VatError, match="item 3: refused"):
+        two_workers.map(_fail, [(k,) for k in range(6)])
+
+
+def test_a_killed_worker_is_replaced_and_its_task_run_again(two_workers, tmp_path):
+    marker = str(tmp_path / "killed")
+    out = two_workers.map(_die_once, [(marker, k) for k in range(10)])
+    assert out == [k + 100 for k in range(10)] and Path(marker).exists()
+
+
+def test_a_task_that_keeps_killing_workers_stops_with_one_line(tmp_path):
+    import dask
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+        w = Workers(2, log=lambda *a: None)
+        try:
+            with pytest.raises(VatError, match="killed its Dask worker") as e:
+                w.map(_always_die, [(1,)], "test stage")
+            assert "\n" not in str(e.value)
+        finally:
+            w.close()
+
+
+def test_a_negative_worker_count_is_refused():
+    with pytest.raises(VatError, match="parallel.workers"):
+        Workers(-1)
+
+
+def _cloud(path):
+    from vat.io import read_cloud_ply
+    return read_cloud_ply(path)
+
+
+def test_one_worker_and_two_workers_make_the_same_survey(tiny_workspace, tmp_path):
+    """The whole pipeline on a one-worker and a two-worker local cluster: every artifact the
+    same (detections, tracks, tags, codes, models, inventory byte for byte; the points
+    within bundle adjustment's float noise)."""
+    runs = {}
+    for n in (1, 2):
+        ws = tmp_path / f"w{n}"
+        ws.mkdir()
+        (ws / "survey").symlink_to(tiny_workspace / "survey")
+        logs = []
+        report = pipeline.run(ws, load_config(overrides=[f"parallel.workers={n}"]), log=logs.append)
+        assert all(report[s] == "ran" for s in pipeline.PIPELINE)
+        assert any(f"{n} worker processes" in line for line in logs)
+        runs[n] = ws
+    a, b = runs[1], runs[2]
+    for rel in ["detections", "tracks"]:
+        for f in sorted((a / rel).glob("c*.*")):
+            assert f.read_bytes() == (b / rel / f.name).read_bytes(), f
+    for rel in ["tags.json", "codes.json", "models.json", "inventory.json"]:
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+    ca, cb = _cloud(a / "clouds" / "all.ply"), _cloud(b / "clouds" / "all.ply")
+    assert len(ca["xyz"]) > 100 and np.array_equal(ca["point3D_id"], cb["point3D_id"])
+    assert np.array_equal(ca["rgb"], cb["rgb"])
+    assert np.abs(ca["xyz"] - cb["xyz"]).max() < 1e-6
+    assert json.loads((a / "inventory.json").read_text())["containers"]

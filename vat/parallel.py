@@ -1,0 +1,227 @@
+"""Parallel work through Dask (``dask.distributed``): the stages hand their independent
+pieces (cameras, image chunks, track pairs) to :class:`Workers`, which sends them as tasks
+to a Dask cluster and gives the results back in the order the pieces were given, so the
+stage combines them exactly as a one-worker run would.
+
+The cluster: by default a ``LocalCluster`` with one single-threaded worker process per
+core, started by ``vat run`` the first time a stage has work for it and closed at the end;
+``parallel.scheduler: tcp://HOST:PORT`` (``--scheduler``) sends the same tasks to a running
+Dask cluster instead (its workers must see the workspace at the same path, e.g. on a shared
+file system, and have vat installed).  ``parallel.workers: 1`` starts a one-worker cluster
+(the baseline the speed-up is measured against).  A stage function called without
+``workers`` (from Python, in tests) runs its tasks one after another in this process, the
+same task functions in the same order.
+
+A worker process that dies (killed, out of memory) is restarted by its nanny and Dask runs
+its tasks again elsewhere; a task that kills ``allowed-failures`` workers stops the stage
+with one line naming it.  Stages write their outputs only when every task is back, so a
+re-run resumes from the stage that stopped.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from contextlib import contextmanager
+
+from .errors import VatError
+
+_CACHE: dict = {}
+_IN_TASK = False
+
+
+def task_threads() -> int:
+    """Threads a library call may use: 1 inside a Dask worker's task (the cluster has one
+    worker per core), 0 (the library's default: every core) anywhere else."""
+    return 1 if _IN_TASK else 0
+
+
+def worker_cache(key, factory):
+    """A per-process object (an ONNX session, the OCR engine) built once and kept for the
+    process's later tasks: each Dask worker builds its own on its first task."""
+    if key not in _CACHE:
+        _CACHE[key] = factory()
+    return _CACHE[key]
+
+
+def _single_threaded():
+    """One thread per task inside a worker: the cluster has one worker per core, and a
+    library that spreads each call over every core would make them fight."""
+    import cv2
+    cv2.setNumThreads(1)
+
+
+def _run_task(fn, args):
+    global _IN_TASK
+    _single_threaded()
+    _IN_TASK = True
+    return fn(*args)
+
+
+def default_workers() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Workers:
+    """Where a stage's tasks run: a Dask client (``client``), or this process when it is
+    None.  ``map`` is the one call the stages use."""
+
+    def __init__(self, n_workers: int = 0, scheduler: str = "", log=print, inline: bool = False):
+        if n_workers < 0:
+            raise VatError("parallel.workers", f"must be 0 (one per core) or more, got {n_workers}")
+        self.requested = n_workers if n_workers > 0 else default_workers()
+        self.scheduler = scheduler
+        self.log = log
+        self.inline = inline
+        self.client = None
+        self._cluster = None
+
+    @classmethod
+    def here(cls, log=print) -> "Workers":
+        """Tasks run one after another in this process (no cluster)."""
+        return cls(1, log=log, inline=True)
+
+    @property
+    def local(self) -> bool:
+        return self.inline
+
+    def _start(self):
+        if self.client is not None or self.local:
+            return
+        try:
+            from dask.distributed import Client, LocalCluster
+        except ImportError as e:  # pragma: no cover - dask is a dependency
+            raise VatError("parallel", f"dask.distributed is not installed ({e})")
+        t0 = time.time()
+        if self.scheduler:
+            try:
+                self.client = Client(self.scheduler, timeout="20s")
+            except (OSError, TimeoutError) as e:
+                raise VatError("--scheduler", f"no Dask scheduler answers at {self.scheduler} ({e})")
+            n = len(self.client.scheduler_info().get("workers", {}))
+            self.log(f"parallel: connected to the Dask scheduler at {self.scheduler} ({n} workers)")
+        else:
+            self._cluster = LocalCluster(n_workers=self.requested, threads_per_worker=1, processes=True,
+                                         dashboard_address=":0", silence_logs=logging.ERROR,
+                                         env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
+            self.client = Client(self._cluster)
+            self.log(f"parallel: started a local Dask cluster, {self.requested} worker processes "
+                     f"({time.time() - t0:.1f} s)")
+
+    @property
+    def n(self) -> int:
+        if self.local:
+            return 1
+        self._start()
+        return max(1, len(self.client.scheduler_info().get("workers", {})))
+
+    def map(self, fn, items: list, label: str = "tasks", log=None, every: float = 10.0,
+            sizes: list | None = None, unit: str = "tasks", final: bool = True, keep: bool = False) -> list:
+        """``fn(*item)`` for every item (a tuple of arguments), results in the items' order.
+        Progress (done of total ``unit``, time left; ``sizes``: how many units each item
+        holds) is logged about every ``every`` seconds, and at the end (unless not ``final``).
+
+        ``keep``: the results stay on the workers that made them and handles come back
+        (Dask futures; here, the results themselves): pass them inside later items and the
+        task receives the result, moved between workers as needed, never through this
+        process; :meth:`release` them when done."""
+        log = log or self.log
+        items = list(items)
+        if not items:
+            return []
+        sizes = list(sizes) if sizes is not None else [1] * len(items)
+        total = sum(sizes)
+        t0 = last = time.time()
+        if self.local:
+            out = []
+            kept = set(_CACHE)
+            done = 0
+            try:
+                for k, it in enumerate(items):
+                    out.append(fn(*it))
+                    done += sizes[k]
+                    if time.time() - last >= every and k + 1 < len(items):
+                        last = time.time()
+                        _progress(log, label, done, total, unit, t0)
+            finally:  # what the tasks built here lives as long as this call, not as long as the process
+                for key in set(_CACHE) - kept:
+                    del _CACHE[key]
+            if final:
+                _progress(log, label, total, total, unit, t0)
+            return out
+        self._start()
+        from dask.distributed import as_completed
+        from distributed.scheduler import KilledWorker
+        tag = f"{label.replace(' ', '-').replace(':', '')}-{os.urandom(4).hex()}"
+        futures = [self.client.submit(_run_task, fn, it, pure=False, key=f"{tag}-{k}") for k, it in enumerate(items)]
+        index = {f.key: k for k, f in enumerate(futures)}
+        out = [None] * len(items)
+        done = 0
+        try:
+            for fut in as_completed(futures):
+                k = index[fut.key]
+                if fut.status == "error":
+                    fut.result()  # raises the task's exception here (a VatError crosses intact)
+                if not keep:
+                    out[k] = fut.result()
+                done += sizes[k]
+                if time.time() - last >= every and done < total:
+                    last = time.time()
+                    _progress(log, label, done, total, unit, t0)
+        except KilledWorker as e:
+            self.client.cancel(futures)
+            raise VatError(label, f"a task killed its Dask worker again and again ({e.args[0] if e.args else e}); "
+                                  "nothing was written for this stage, re-run to resume") from None
+        except BaseException:
+            self.client.cancel(futures)
+            raise
+        if final:
+            _progress(log, label, total, total, unit, t0)
+        return futures if keep else out
+
+    def release(self, handles: list) -> None:
+        """Drop results kept on the workers (``map(..., keep=True)``)."""
+        if not self.local and handles:
+            self.client.cancel(handles)
+
+    def close(self):
+        if self.client is not None:
+            self.client.close()
+        if self._cluster is not None:
+            self._cluster.close()
+        self.client = self._cluster = None
+
+
+def _progress(log, label, done, total, unit, t0):
+    el = time.time() - t0
+    if done >= total:
+        log(f"{label}: {total}/{total} {unit} done in {el:.1f} s")
+    else:
+        log(f"{label}: {done}/{total} {unit}, {el:.0f} s elapsed, about {el / max(done, 1) * (total - done):.0f} s left")
+
+
+@contextmanager
+def workers_for(cfg, log=print):
+    """The run's :class:`Workers` from the ``parallel`` settings; the cluster starts on the
+    first task and is closed on leaving."""
+    w = Workers(cfg.workers, cfg.scheduler, log)
+    try:
+        yield w
+    finally:
+        w.close()
+
+
+def chunks(seq: list, n_chunks: int) -> list[list]:
+    """``seq`` cut into at most ``n_chunks`` contiguous runs of near-equal length (order kept)."""
+    seq = list(seq)
+    n_chunks = max(1, min(n_chunks, len(seq)))
+    size, extra = divmod(len(seq), n_chunks)
+    out, i = [], 0
+    for k in range(n_chunks):
+        j = i + size + (1 if k < extra else 0)
+        out.append(seq[i:j])
+        i = j
+    return [c for c in out if c]
