@@ -52,8 +52,21 @@ def _pid(_):
     return os.getpid()
 
 
-def _total(parts):
-    return sum(parts)
+def _cached(x):
+    from vat.parallel import worker_cache
+    return worker_cache(("test", x), lambda: [x] * 1000)[0]
+
+
+def _cache_size():
+    from vat import parallel
+    return len(parallel._CACHE)
+
+
+def test_forget_drops_what_the_workers_built(two_workers):
+    assert two_workers.map(_cached, [(k,) for k in range(8)]) == list(range(8))
+    assert sum(two_workers.client.run(_cache_size).values()) >= 8
+    two_workers.forget()
+    assert sum(two_workers.client.run(_cache_size).values()) == 0
 
 
 def test_chunks_keep_order_and_cover_everything():
@@ -70,13 +83,6 @@ def test_map_gives_results_in_order_on_two_worker_processes(two_workers):
     assert two_workers.map(_square, items) == Workers.here().map(_square, items)
     pids = set(two_workers.map(_pid, [(k,) for k in range(20)]))
     assert os.getpid() not in pids and len(pids) >= 1 and two_workers.n == 2
-
-
-def test_kept_results_feed_later_tasks_without_coming_back(two_workers):
-    kept = two_workers.map(_square, [(k,) for k in range(6)], keep=True)
-    assert all(hasattr(h, "key") for h in kept)  # futures, not values
-    assert two_workers.map(_total, [(kept[:3],), (kept[3:],)]) == [0 + 1 + 4, 9 + 16 + 25]
-    two_workers.release(kept)
 
 
 def test_a_task_error_crosses_as_the_same_one_line_error(two_workers):

@@ -89,6 +89,13 @@ def ocr_engine():
         return _ENGINE
 
 
+def forget_engine() -> None:
+    """Drop the process's OCR engine (a Dask worker does between stages)."""
+    global _ENGINE
+    with _ENGINE_LOCK:
+        _ENGINE = None
+
+
 def ocr_lines(image_bgr: np.ndarray) -> list[dict]:
     """Raw OCR of an image: ``[{"text", "score" (0..1), "box" (4, 2) pixels}]``."""
     engine = ocr_engine()

@@ -51,6 +51,14 @@ def _single_threaded():
     cv2.setNumThreads(1)
 
 
+def _forget():
+    import gc
+    _CACHE.clear()
+    from . import codes
+    codes.forget_engine()
+    gc.collect()
+
+
 def _run_task(fn, args):
     global _IN_TASK
     _single_threaded()
@@ -119,15 +127,10 @@ class Workers:
         return max(1, len(self.client.scheduler_info().get("workers", {})))
 
     def map(self, fn, items: list, label: str = "tasks", log=None, every: float = 10.0,
-            sizes: list | None = None, unit: str = "tasks", final: bool = True, keep: bool = False) -> list:
+            sizes: list | None = None, unit: str = "tasks", final: bool = True) -> list:
         """``fn(*item)`` for every item (a tuple of arguments), results in the items' order.
         Progress (done of total ``unit``, time left; ``sizes``: how many units each item
-        holds) is logged about every ``every`` seconds, and at the end (unless not ``final``).
-
-        ``keep``: the results stay on the workers that made them and handles come back
-        (Dask futures; here, the results themselves): pass them inside later items and the
-        task receives the result, moved between workers as needed, never through this
-        process; :meth:`release` them when done."""
+        holds) is logged about every ``every`` seconds, and at the end (unless not ``final``)."""
         log = log or self.log
         items = list(items)
         if not items:
@@ -165,8 +168,7 @@ class Workers:
                 k = index[fut.key]
                 if fut.status == "error":
                     fut.result()  # raises the task's exception here (a VatError crosses intact)
-                if not keep:
-                    out[k] = fut.result()
+                out[k] = fut.result()
                 done += sizes[k]
                 if time.time() - last >= every and done < total:
                     last = time.time()
@@ -180,12 +182,16 @@ class Workers:
             raise
         if final:
             _progress(log, label, total, total, unit, t0)
-        return futures if keep else out
+        return out
 
-    def release(self, handles: list) -> None:
-        """Drop results kept on the workers (``map(..., keep=True)``)."""
-        if not self.local and handles:
-            self.client.cancel(handles)
+    def forget(self) -> None:
+        """Drop what the workers built for the last stage (ONNX sessions, the OCR engine, the
+        survey) so it does not stay in memory through the stages that follow."""
+        if self.client is not None:
+            try:
+                self.client.run(_forget)
+            except Exception:  # a worker that went away has nothing left to forget
+                pass
 
     def close(self):
         if self.client is not None:

@@ -103,6 +103,8 @@ def _run(ws, survey, cfg: Config, log, workers=None) -> dict:
         clear_stamp(ws, name)  # a stage killed from here on leaves no stamp behind
         t0 = time.time()
         _call(stage, fn, ws.root, cfg, log, workers=workers)
+        if workers is not None:
+            workers.forget()
         write_stamp(ws, stamp)
         report[name] = "ran"
         log(f"run: {name} done in {time.time() - t0:.1f} s")

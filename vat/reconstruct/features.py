@@ -27,7 +27,7 @@ class ImageData:
     cfw: np.ndarray = None          # 4x4 cam_from_world
     area: float = 1.0               # image width * height, pixels
     rgb: np.ndarray = None          # (N, 3) uint8 colour at each keypoint (bilinear)
-    ref: tuple = None               # (features task, position in it): where ``desc`` is kept
+    desc_file: str = None           # where ``desc`` waits on disk for the matching tasks (.npy)
 
 
 def _enlarge(box, margin, w, h):
@@ -117,22 +117,31 @@ def _colours_at(bgr: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return c.reshape(-1, 3)[:, ::-1].copy()
 
 
-def _without_descriptors(part: list) -> list:
-    """What the stage's own process needs of a features task's result: no descriptors
-    (they stay on the worker for the matching tasks)."""
-    return [(xy, members, rays, rgb) for xy, _, members, rays, rgb in part]
-
-
-def features_chunk(workspace: str, items: list, opts: dict) -> list:
-    """One task: :func:`image_features` of ``items`` [(path, camera name, boxes, frame)]."""
+def features_chunk(workspace: str, items: list, opts: dict, desc_dir: str) -> list:
+    """One task: :func:`image_features` of ``items`` [(path, camera name, boxes, frame,
+    image id)]; each image's descriptors go to ``desc_dir/<image id>.npy`` (read back by the
+    matching tasks, so neither this process nor the stage's holds them); returns per image
+    (xy, members, rays, rgb, descriptor file)."""
     import cv2
 
     from ..parallel import worker_cache
     from ..survey import load_survey
     survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
     sift = cv2.SIFT_create(nfeatures=int(opts["max_features"]))
-    return [image_features(path, boxes, survey.cameras[cam].camera, opts, sift, f"frame {fi}, camera {cam}")
-            for path, cam, boxes, fi in items]
+    out = []
+    for path, cam, boxes, fi, image_id in items:
+        xy, desc, members, rays, rgb = image_features(path, boxes, survey.cameras[cam].camera, opts, sift,
+                                                      f"frame {fi}, camera {cam}")
+        f = str(Path(desc_dir) / f"{image_id}.npy")
+        np.save(f, desc)
+        out.append((xy, members, rays, rgb, f))
+    return out
+
+
+def load_descriptors(path: str) -> np.ndarray:
+    """An image's descriptors as written by :func:`features_chunk` (memory-mapped: a
+    matching task reads only the rows of the tracks it matches)."""
+    return np.load(path, mmap_mode="r")
 
 
 IMAGES_PER_TASK = 8
@@ -140,43 +149,27 @@ IMAGES_PER_TASK = 8
 
 
 def extract_features(images: list[ImageData], survey: Survey, opts: dict, log=print, workers=None,
-                     workspace=None) -> list:
+                     workspace=None, desc_dir=None) -> None:
     """SIFT on the crops of the enlarged track boxes of every image (RootSIFT descriptors),
     in chunks of images on ``workers`` (:mod:`vat.parallel`; default here, in order).
-    Sets each image's keypoints, rays, members and colours; its descriptors stay where its
-    task ran (``ImageData.ref``: task, position).  Returns the tasks' handles, for
-    :func:`views_from`."""
+    Sets each image's keypoints, rays, members and colours; its descriptors are written to
+    ``desc_dir`` (``ImageData.desc_file``), where the matching tasks read them."""
     from ..parallel import Workers, chunks
     workers = workers or Workers.here(log)
     n_with = [im for im in images if im.boxes]
     ws = str(workspace if workspace is not None else survey.root.parent)
-    parts = chunks(list(range(len(n_with))), max(1, -(-len(n_with) // IMAGES_PER_TASK)))
-    tasks = [(ws, [(str(n_with[i].path), n_with[i].cam, n_with[i].boxes, n_with[i].frame_index) for i in part], opts)
+    parts = chunks(n_with, max(1, -(-len(n_with) // IMAGES_PER_TASK)))
+    tasks = [(ws, [(str(im.path), im.cam, im.boxes, im.frame_index, im.image_id) for im in part], opts, str(desc_dir))
              for part in parts]
-    handles = workers.map(features_chunk, tasks, "reconstruct: features", sizes=[len(t[1]) for t in tasks],
-                          unit="images", keep=True)
-    light = workers.map(_without_descriptors, [(h,) for h in handles], "reconstruct: feature positions", final=False)
-    for k, (part, res) in enumerate(zip(parts, light)):
-        for p, (i, (xy, members, rays, rgb)) in enumerate(zip(part, res)):
-            im = n_with[i]
-            im.xy, im.members, im.rays, im.rgb, im.ref = xy, members, rays, rgb, (k, p)
+    results = workers.map(features_chunk, tasks, "reconstruct: features", sizes=[len(t[1]) for t in tasks],
+                          unit="images")
+    for part, res in zip(parts, results):
+        for im, (xy, members, rays, rgb, f) in zip(part, res):
+            im.xy, im.members, im.rays, im.rgb, im.desc_file = xy, members, rays, rgb, f
     for im in images:
         if im.xy is None:
             im.xy, im.rays, im.rgb = np.empty((0, 2)), np.empty((0, 3)), np.empty((0, 3), np.uint8)
             im.desc = np.empty((0, 128), np.float32)
-    return handles
-
-
-def views_from(spec: dict, results: dict) -> dict:
-    """Inside a matching task: the views ``spec`` {image index: (ImageData without
-    descriptors, (task, position))} with their descriptors from the features tasks'
-    ``results`` {task: result}."""
-    out = {}
-    for li, (v, ref) in spec.items():
-        if ref is not None:
-            v.desc = results[ref[0]][ref[1]][1]
-        out[li] = v
-    return out
 
 
 def _in_sorted(arr, v):

@@ -3,6 +3,8 @@ matching, triangulation, bundle adjustment, filtering), and writing ``sparse/`` 
 ``clouds/``."""
 from __future__ import annotations
 
+import shutil
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -16,7 +18,7 @@ from ..io import atomic_dir, write_cloud_ply, write_json
 from ..parallel import Workers, chunks
 from ..survey import Survey, load_survey
 from .bundle import bundle_adjust, resolve_ba_refine
-from .features import ImageData, extract_features, views_from
+from .features import ImageData, extract_features, load_descriptors
 from .matching import _cross_track_pairs, intra_track_pairs, match_pair
 from .occluders import _filter_occluders, _point_tracks
 from .rig import build_rig_reconstruction
@@ -79,17 +81,20 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
 
     # 1. features
     t0 = time.perf_counter()
-    feats = extract_features(images, survey, opts, log, workers, ws)
-    timings["features"] = time.perf_counter() - t0
-    n_feat = sum(len(im.xy) for im in images)
-    log(f"reconstruct: {n_feat} features in {timings['features']:.1f} s")
-    tracks = _track_views(images)
+    desc_dir = Path(tempfile.mkdtemp(prefix=".descriptors.", suffix=".tmp", dir=ws))  # a killed run's is cleaned
+    try:
+        extract_features(images, survey, opts, log, workers, ws, desc_dir)
+        timings["features"] = time.perf_counter() - t0
+        n_feat = sum(len(im.xy) for im in images)
+        log(f"reconstruct: {n_feat} features in {timings['features']:.1f} s")
+        tracks = _track_views(images)
 
-    # 2. matching and 3. triangulation
-    centres = np.array([invert_T(im.cfw)[:3, 3] for im in images])
-    matches, pts = _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, workers,
-                                          ws, feats, log)
-    workers.release(feats)
+        # 2. matching and 3. triangulation
+        centres = np.array([invert_T(im.cfw)[:3, 3] for im in images])
+        matches, pts = _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings,
+                                              workers, ws, log)
+    finally:
+        shutil.rmtree(desc_dir, ignore_errors=True)
     _add_points(rec, images, pts)
 
     # 4. bundle adjustment (structure only unless cfg.ba_refine says more), then filtering
@@ -173,23 +178,25 @@ PAIRS_PER_TASK = 64
 """View pairs per matching task (a few ms to tens of ms a pair)."""
 
 
-def match_chunk(workspace: str, pairs: list, spec: dict, results: dict, cfg, opts: dict) -> list:
-    """One task: :func:`match_pair` for ``pairs`` [(image a, image b, track a, track b)],
-    ``spec`` naming those images and ``results`` the features tasks holding their
-    descriptors (see :func:`views_from`); returns the (M, 2) match arrays in order."""
+def match_chunk(workspace: str, pairs: list, views: dict, cfg, opts: dict) -> list:
+    """One task: :func:`match_pair` for ``pairs`` [(image a, image b, track a, track b)];
+    ``views`` holds those images without descriptors, read here from their files; returns
+    the (M, 2) match arrays in order."""
     import cv2
 
     from ..parallel import worker_cache
     survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
-    views = views_from(spec, results)
+    for v in views.values():
+        if v.desc is None:
+            v.desc = load_descriptors(v.desc_file)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     return [match_pair(views[a], views[a].members[ka], views[b], views[b].members[kb], survey, cfg, opts, matcher)
             for a, b, ka, kb in pairs]
 
 
-def _spec_for(images, pairs) -> dict:
-    """The views a matching task needs, without descriptors (the task takes them from the
-    features tasks), with only those tracks' members."""
+def _views_for(images, pairs) -> dict:
+    """The views a matching task needs, without descriptors (the task reads them from
+    their files), with only those tracks' members."""
     need = defaultdict(set)
     for a, b, ka, kb in pairs:
         need[a].add(ka)
@@ -198,22 +205,18 @@ def _spec_for(images, pairs) -> dict:
     for li, keys in need.items():
         im = images[li]
         v = ImageData(im.image_id, im.frame_index, im.cam, im.path)
-        v.xy, v.rays, v.cfw, v.area, v.desc = im.xy, im.rays, im.cfw, im.area, im.desc
+        v.xy, v.rays, v.cfw, v.area, v.desc, v.desc_file = im.xy, im.rays, im.cfw, im.area, im.desc, im.desc_file
         v.members = {k: im.members[k] for k in keys}
-        out[li] = (v, im.ref)
+        out[li] = v
     return out
 
 
-def _run_matching(pairs, matches, label, images, survey, cfg, opts, workers, workspace, feats, log=print) -> int:
+def _run_matching(pairs, matches, label, images, survey, cfg, opts, workers, workspace, log=print) -> int:
     """Matches the track views of every pair ``(image a, image b, track a, track b)`` into
     ``matches`` ({(a, b) with a < b: (M, 2) feature indices}), in chunks of pairs on
-    ``workers`` (``feats``: the features tasks' handles); returns the matches added."""
+    ``workers``; returns the matches added."""
     parts = chunks(pairs, max(1, -(-len(pairs) // PAIRS_PER_TASK)))
-    tasks = []
-    for part in parts:
-        spec = _spec_for(images, part)
-        tasks.append((str(workspace), part, spec, {r[0]: feats[r[0]] for _, r in spec.values() if r is not None},
-                      cfg, opts))
+    tasks = [(str(workspace), part, _views_for(images, part), cfg, opts) for part in parts]
     n = 0
     results = [m for part in workers.map(match_chunk, tasks, f"reconstruct: {label}",
                                          sizes=[len(t[1]) for t in tasks], unit="pairs") for m in part]
@@ -228,7 +231,7 @@ def _run_matching(pairs, matches, label, images, survey, cfg, opts, workers, wor
 
 
 def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, opts, timings, workers, workspace,
-                           feats, log=print):
+                           log=print):
     """Steps 2 and 3: matches within tracks, a first triangulation, from it the pairs across
     tracks and cameras and their matches, then the triangulation of all of them.  Adds the
     steps' times to ``timings``; returns (matches, [(xyz, obs (k, 2)), ...])."""
@@ -240,7 +243,7 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
     t0 = time.perf_counter()
     matches: dict[tuple[int, int], np.ndarray] = {}
     pairs = intra_track_pairs(images, tracks, cfg, opts)
-    n_m = _run_matching(pairs, matches, "matching within tracks", images, survey, cfg, opts, workers, workspace, feats, log)
+    n_m = _run_matching(pairs, matches, "matching within tracks", images, survey, cfg, opts, workers, workspace, log)
     timings["matching"] = time.perf_counter() - t0
     log(f"reconstruct: {len(pairs)} pairs within {len(tracks)} tracks, {n_m} verified matches")
 
@@ -252,7 +255,7 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
     # 2b. cross-camera (and cross-track) pairs
     t0 = time.perf_counter()
     cross = _cross_track_pairs(images, tracks, pts, survey, opts)
-    n_c = _run_matching(cross, matches, "matching across tracks", images, survey, cfg, opts, workers, workspace, feats, log)
+    n_c = _run_matching(cross, matches, "matching across tracks", images, survey, cfg, opts, workers, workspace, log)
     timings["matching"] += time.perf_counter() - t0
     log(f"reconstruct: {len(cross)} cross-track pairs, {n_c} verified matches")
 
