@@ -11,6 +11,10 @@ from ..iso6346 import SIZE_CLASSES
 from .clouds import Observation
 
 SLIDE_STEP_M = 0.25  # m: the slide along a face in fit_cuboid, finer than the refinement grid's span (0.3 m)
+# A fit whose cost lies within this share of the best explains the evidence as well as the
+# best: the positions within it make ``Cuboid.uncertainty_m``, and size classes within it
+# are undecided (vat.model.size).
+FLAT_SHARE = 0.05
 # Two containers on the ground cannot stand in one place.  Fitted footprints of neighbours
 # in a tight row (0.25 m apart) may overlap by their position noise, a few per cent of the
 # smaller one; beyond that, each further share of overlap costs AVOID_WEIGHT (the fit
@@ -97,18 +101,83 @@ def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     return np.all(to_eye < 0, axis=1)
 
 
-def _edge_weights(n=7):
-    """(12 n, 8) weights turning a box's 8 corners into n points along each of its 12 edges."""
-    edges = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
-    s = np.linspace(0, 1, n)
-    W = np.zeros((12 * n, 8))
-    for k, (a, b) in enumerate(edges):
-        W[k * n:(k + 1) * n, a] = 1 - s
-        W[k * n:(k + 1) * n, b] = s
-    return W
+_EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+
+
+def _edge_weights(n=7, spacing: float | None = None, size=None):
+    """Weights (M, 8) turning a box's 8 corners into points along each of its 12 edges: n per
+    edge, or with ``spacing`` (m) one every ``spacing`` along an edge of a box of ``size``
+    (L, W, H), corners included."""
+    rows = []
+    for a, b in _EDGES:
+        if spacing is None:
+            m = n
+        else:
+            length = size[0] if (a, b) in ((0, 1), (2, 3), (4, 5), (6, 7)) else size[1] if (a, b) in (
+                (1, 2), (3, 0), (5, 6), (7, 4)) else size[2]
+            m = int(np.ceil(length / spacing)) + 1
+        s = np.linspace(0, 1, m)
+        W = np.zeros((m, 8))
+        W[:, a], W[:, b] = 1 - s, s
+        rows.append(W)
+    return np.concatenate(rows)
 
 
 _EDGE_WEIGHTS = _edge_weights()
+# With occluders the box's image is cut where a neighbour hides it, between two samples of
+# an edge: sample the edges at one spacing whatever the box's size, so that two boxes
+# sharing a face (a 20 ft and a 40 ft behind one door end) are sampled alike on it.  Half
+# a metre is a fifth of a container's width (a neighbour's edge falls within a quarter
+# of the door's width of a sample).
+OCCLUDED_EDGE_SPACING_M = 0.5
+_FINE_WEIGHTS: dict = {}
+
+
+def _fine_weights(corners: np.ndarray) -> np.ndarray:
+    size = (round(float(np.linalg.norm(corners[1] - corners[0])), 3),
+            round(float(np.linalg.norm(corners[3] - corners[0])), 3), round(float(corners[4, 2] - corners[0, 2]), 3))
+    if size not in _FINE_WEIGHTS:
+        _FINE_WEIGHTS[size] = _edge_weights(spacing=OCCLUDED_EDGE_SPACING_M, size=size)
+    return _FINE_WEIGHTS[size]
+
+
+@dataclass(frozen=True)
+class Occluder:
+    """Another container's box, which may hide part of the one being fitted."""
+    centre_xy: tuple
+    yaw: float
+    size: tuple  # (L, W, H)
+    ground_z: float
+
+    @classmethod
+    def of(cls, fit: "Cuboid") -> "Occluder":
+        return cls(tuple(float(v) for v in fit.centre[:2]), float(fit.yaw), tuple(fit.size), float(fit.ground_z))
+
+
+def hidden_by(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
+    """(K, N) mask: the segment from camera centre ``eyes[k]`` to point ``pts[n]`` passes
+    through one of the ``occluders`` (slab test in each box's own frame) before it reaches
+    the point."""
+    eyes, pts = np.asarray(eyes, float), np.asarray(pts, float)
+    out = np.zeros((len(eyes), len(pts)), bool)
+    for o in occluders:
+        c, s = np.cos(o.yaw), np.sin(o.yaw)
+        L, W, H = o.size
+
+        def local(x):
+            d = x[..., :2] - np.asarray(o.centre_xy)
+            return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], x[..., 2] - o.ground_z], -1)
+        e, p = local(eyes)[:, None, :], local(pts)[None, :, :]
+        d = p - e
+        lo, hi = np.array([-L / 2, -W / 2, 0.0]), np.array([L / 2, W / 2, H])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - e) / d, (hi - e) / d
+        t1 = np.where(d == 0, np.where((e >= lo) & (e <= hi), -np.inf, np.inf), t1)
+        t2 = np.where(d == 0, np.where((e >= lo) & (e <= hi), np.inf, -np.inf), t2)
+        t_in = np.minimum(t1, t2).max(axis=-1)
+        t_out = np.maximum(t1, t2).min(axis=-1)
+        out |= (t_out >= np.maximum(t_in, 0.0)) & (t_in < 1.0 - 1e-6)
+    return out
 
 
 def _projected_box(ob: Observation, corners):
@@ -134,24 +203,39 @@ class _BoxViews:
             by_cam.setdefault(id(ob.camera), []).append(ob)
         self.n = len(observations)
         self.groups = [(obs[0].camera, np.array([o.cam_from_world[:3, :3] for o in obs]),
-                        np.array([o.cam_from_world[:3, 3] for o in obs]), np.array([o.box for o in obs], float))
+                        np.array([o.cam_from_world[:3, 3] for o in obs]), np.array([o.box for o in obs], float),
+                        np.array([o.centre for o in obs], float))
                        for obs in by_cam.values()]
 
-    def cost(self, corners: np.ndarray) -> float:
+    def cost(self, corners: np.ndarray, occluders: list | None = None) -> float:
         """Mean over the views of 1 - IoU between the box's image (the bounding box of its
-        projected edges, clipped to the image) and the track box; 1 where it is unseen."""
+        projected edges, clipped to the image) and the track box; 1 where it is unseen.
+
+        ``occluders``: other containers' boxes (``Occluder``).  A track box shows only what
+        the camera saw of the container, so the box's image is then made of the edge points
+        that no occluder hides (the segment from the camera to the point passes through
+        none): the far part of a container standing between neighbours, hidden behind
+        them, is neither demanded nor penalised by the track boxes."""
         if not self.n:
             return 0.0
-        pts = _EDGE_WEIGHTS @ corners
+        pts = (_fine_weights(corners) if occluders else _EDGE_WEIGHTS) @ corners
         total = 0.0
-        for cam, R, t, boxes in self.groups:
+        for cam, R, t, boxes, eyes in self.groups:
             k = len(boxes)
             P = np.einsum("kij,nj->kni", R, pts) + t[:, None, :]
             uv, valid = cam.project(P.reshape(-1, 3))
             uv, valid = uv.reshape(k, -1, 2), valid.reshape(k, -1).all(axis=1)
             uv = np.where(np.isfinite(uv), uv, 0.0)
             size = np.array([cam.width, cam.height], float)
-            lo, hi = np.clip(uv.min(axis=1), 0, size), np.clip(uv.max(axis=1), 0, size)
+            if occluders:
+                seen = ~hidden_by(eyes, pts, occluders)  # (k, n)
+                valid &= seen.any(axis=1)
+                big = np.where(seen[..., None], uv, np.inf).min(axis=1), np.where(seen[..., None], uv, -np.inf).max(axis=1)
+                lo_raw = np.where(np.isfinite(big[0]), big[0], 0.0)
+                hi_raw = np.where(np.isfinite(big[1]), big[1], 0.0)
+            else:
+                lo_raw, hi_raw = uv.min(axis=1), uv.max(axis=1)
+            lo, hi = np.clip(lo_raw, 0, size), np.clip(hi_raw, 0, size)
             ok = valid & ((hi - lo) >= 1).all(axis=1)
             ix = np.maximum(0.0, np.minimum(hi[:, 0], boxes[:, 2]) - np.maximum(lo[:, 0], boxes[:, 0]))
             iy = np.maximum(0.0, np.minimum(hi[:, 1], boxes[:, 3]) - np.maximum(lo[:, 1], boxes[:, 1]))
@@ -172,6 +256,10 @@ class Cuboid:
     residual_m: float
     uncertainty_m: float
     n_points: int
+    # with ``fit_cuboid(per_class=True)``: the best fit of every size class and its cost
+    # (with the ``avoid`` term), from which vat.model.size decides the class
+    alternatives: dict | None = None
+    class_costs: dict | None = None
 
     @property
     def reported_uncertainty_m(self) -> float:
@@ -206,7 +294,8 @@ def interpenetration(fp: np.ndarray, others: list) -> float:
 
 
 def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0,
-               size_class: str | None = None, avoid: list | None = None) -> Cuboid | None:
+               size_class: str | None = None, avoid: list | None = None, occluders: list | None = None,
+               per_class: bool = False) -> Cuboid | None:
     """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
 
     Candidates (size class x the two axis assignments x face positions) are ranked by the
@@ -215,7 +304,11 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     ``size_class`` (from the size-type code painted on the container) fixes the class: a
     door end seen head-on shows nothing of the container's length.  ``avoid``: footprints of
     other containers; standing inside one costs ``AVOID_WEIGHT`` per share of overlap
-    (``interpenetration``).  ``Cuboid.cost`` is the fit's cost without that term."""
+    (``interpenetration``).  ``occluders``: other containers' boxes that may hide part of
+    this one from the cameras (``_BoxViews.cost``).  With ``per_class`` every size class is
+    refined, not only the winner's, and ``Cuboid.alternatives`` holds the best fit of each
+    (what ``vat.model.size`` decides the class from).  ``Cuboid.cost`` is the fit's cost
+    without the ``avoid`` term."""
     if len(xyz) < 6:
         return None
     yaw0 = estimate_yaw(xyz[:, :2])
@@ -236,6 +329,7 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
 
     mid = xyz[:, :2].mean(axis=0)
     avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < AVOID_REACH_M]
+    occluders = [o for o in (occluders or []) if np.linalg.norm(np.asarray(o.centre_xy) - mid) < AVOID_REACH_M]
 
     def penalty(centre, yaw, size):
         if not avoid:
@@ -244,11 +338,13 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
 
     def total(centre, yaw, size):
         corners = box_corners([centre[0], centre[1], ground_z], size, yaw)
-        return point_cost(centre, yaw, size) + box_weight * views.cost(corners) + penalty(centre, yaw, size)
+        return (point_cost(centre, yaw, size) + box_weight * views.cost(corners, occluders)
+                + penalty(centre, yaw, size))
 
     shortlist = []
     classes = {size_class: SIZE_CLASSES[size_class]} if size_class in SIZE_CLASSES else SIZE_CLASSES
-    for size_class, size in classes.items():
+    occluders_given, occluders = occluders, []  # none while ranking: see below
+    for cls, size in classes.items():
         L, W, H = size
         ranked = []
         for yaw in (yaw0, yaw0 + np.pi / 2):
@@ -266,40 +362,81 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
         # the projection against the track boxes tells them apart
         if len({round(float(y), 6) for _, _, y in picked}) == 1:
             picked += [next(r for r in ranked if abs(r[2] - picked[0][2]) > 1e-6)]
-        shortlist += [(total(ctr, yaw, size), ctr, yaw, size_class) for _, ctr, yaw in picked]
-    _, centre, yaw, size_class = min(shortlist, key=lambda t: t[0])
-    size = SIZE_CLASSES[size_class]
-    c, s = np.cos(yaw), np.sin(yaw)
-    k_best, ctr_best = total(centre, yaw, size), centre
-    costs = [(k_best, ctr_best)]
-    # Points on part of one face leave the box free to slide along that face: every
-    # candidate above was ranked by the points alone, so slide the winner along each axis
-    # by up to half its extent and let the 2D boxes decide too.
-    for axis, extent in ((np.array([c, s]), size[0]), (np.array([-s, c]), size[1])):
-        base = ctr_best
-        for d in np.arange(-extent / 2, extent / 2 + 1e-9, SLIDE_STEP_M):
-            ctr = base + d * axis
-            k = total(ctr, yaw, size)
-            costs.append((k, ctr))
-            if k < k_best:
-                k_best, ctr_best = k, ctr
-    for step in (0.1, 0.03):
-        base = ctr_best
-        for du in np.arange(-3, 4) * step:
-            for dv in np.arange(-3, 4) * step:
-                ctr = base + np.array([c * du - s * dv, s * du + c * dv])
+        shortlist += [(ctr, yaw, cls) for _, ctr, yaw in picked]
+    # Only the occluders that hide part of some candidate from some camera count (a box far
+    # off or behind the cameras changes nothing, and testing it in every view is costly).
+    if occluders_given:
+        eyes_all = np.array([o.centre for o in observations]) if observations else np.zeros((0, 3))
+        samples = np.concatenate([_fine_weights(box_corners([c[0], c[1], ground_z], SIZE_CLASSES[k], y))
+                                  @ box_corners([c[0], c[1], ground_z], SIZE_CLASSES[k], y) for c, y, k in shortlist])
+        # a candidate may slide by half its length: grow each sample set by that much
+        occluders = [o for o in occluders_given if len(eyes_all)
+                     and hidden_by(eyes_all, _spread(samples, shortlist), [o]).any()]
+    shortlist = [(total(ctr, yaw, SIZE_CLASSES[cls]), ctr, yaw, cls) for ctr, yaw, cls in shortlist]
+
+    # every class refined (per_class): slide in steps of twice SLIDE_STEP_M, which the
+    # refinement grid's span (+-0.3 m) still closes, for the time four refinements take
+    step_m = 2 * SLIDE_STEP_M if per_class else SLIDE_STEP_M
+
+    def refine(centre, yaw, cls):
+        size = SIZE_CLASSES[cls]
+        c, s = np.cos(yaw), np.sin(yaw)
+        k_best, ctr_best = total(centre, yaw, size), centre
+        costs = [(k_best, ctr_best)]
+        # Points on part of one face leave the box free to slide along that face: every
+        # candidate above was ranked by the points alone, so slide the winner along each axis
+        # by up to half its extent and let the 2D boxes decide too.
+        for axis, extent in ((np.array([c, s]), size[0]), (np.array([-s, c]), size[1])):
+            base = ctr_best
+            for d in np.arange(-extent / 2, extent / 2 + 1e-9, step_m):
+                ctr = base + d * axis
                 k = total(ctr, yaw, size)
                 costs.append((k, ctr))
                 if k < k_best:
                     k_best, ctr_best = k, ctr
-    near = np.array([ctr for k, ctr in costs if k <= k_best * 1.05 + 1e-6])
-    unc = float(np.max(np.linalg.norm(near - ctr_best, axis=1))) + 0.03
-    L, W, H = size
-    d = _surface_distance(xyz, ctr_best, yaw, L, W, H, ground_z)
-    k_fit = k_best - penalty(ctr_best, yaw, size)
-    yaw = float((yaw + np.pi) % (2 * np.pi) - np.pi)
-    return Cuboid(np.array([ctr_best[0], ctr_best[1], ground_z + H / 2]), yaw, size_class, size, ground_z, k_fit,
-                  float(np.median(d)), unc, len(xyz))
+        for step in (0.1, 0.03):
+            base = ctr_best
+            for du in np.arange(-3, 4) * step:
+                for dv in np.arange(-3, 4) * step:
+                    ctr = base + np.array([c * du - s * dv, s * du + c * dv])
+                    k = total(ctr, yaw, size)
+                    costs.append((k, ctr))
+                    if k < k_best:
+                        k_best, ctr_best = k, ctr
+        near = np.array([ctr for k, ctr in costs if k <= k_best * (1 + FLAT_SHARE) + 1e-6])
+        unc = float(np.max(np.linalg.norm(near - ctr_best, axis=1))) + 0.03
+        L, W, H = size
+        d = _surface_distance(xyz, ctr_best, yaw, L, W, H, ground_z)
+        k_fit = k_best - penalty(ctr_best, yaw, size)
+        yaw_out = float((yaw + np.pi) % (2 * np.pi) - np.pi)
+        return k_best, Cuboid(np.array([ctr_best[0], ctr_best[1], ground_z + H / 2]), yaw_out, cls, size, ground_z,
+                              k_fit, float(np.median(d)), unc, len(xyz))
+
+    if not per_class:
+        _, centre, yaw, cls = min(shortlist, key=lambda t: t[0])
+        return refine(centre, yaw, cls)[1]
+    refined = {}
+    for cls in classes:
+        _, centre, yaw, _ = min((t for t in shortlist if t[3] == cls), key=lambda t: t[0])
+        refined[cls] = refine(centre, yaw, cls)
+    best = min(refined, key=lambda k: refined[k][0])
+    fit = refined[best][1]
+    fit.alternatives = {k: f for k, (_, f) in refined.items()}
+    fit.class_costs = {k: float(t) for k, (t, _) in refined.items()}
+    return fit
+
+
+def _spread(samples: np.ndarray, shortlist: list) -> np.ndarray:
+    """The samples and copies of them moved half a box length either way along each
+    candidate's axes (where the slide in ``fit_cuboid`` may take it)."""
+    out = [samples]
+    half_l = max(v[0] for v in SIZE_CLASSES.values()) / 2
+    half_w = max(v[1] for v in SIZE_CLASSES.values()) / 2
+    for yaw in {round(float(y), 6) for _, y, _ in shortlist}:
+        for axis, reach in ((np.array([np.cos(yaw), np.sin(yaw), 0.0]), half_l),
+                            (np.array([-np.sin(yaw), np.cos(yaw), 0.0]), half_w)):
+            out += [samples + axis * reach, samples - axis * reach]
+    return np.concatenate(out)
 
 
 def _axis_candidates(w: np.ndarray, extent: float) -> list[float]:
