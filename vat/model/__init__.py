@@ -27,6 +27,7 @@ one another are refitted clear of each other: two containers cannot stand in one
 Files, in the order the stage uses them: ``clouds.py`` (a track's points, boxes and
 identities), ``points.py`` (cleaning a track's cloud), ``cuboid.py`` (fitting one box),
 ``sphere.py`` (the thesis' spheres), ``merge.py`` (which track models are one container),
+``size.py`` (which size class each container is, the painted code as evidence),
 ``stage.py`` (``model_workspace``: reading the workspace, building and writing the models).
 """
 from ..iso6346 import SIZE_CLASSES
@@ -34,11 +35,12 @@ from .clouds import FIRM_READS, Observation, TrackCloud
 from .cuboid import AVOID_WEIGHT, OVERLAP_TOLERANCE, SLIDE_STEP_M, Cuboid, estimate_yaw, fit_cuboid, interpenetration
 from .merge import MAX_REFIT_RISE, MIN_HEIGHT_SHARE, group_tracks, seen_apart
 from .points import clean_points, inside_track_boxes, split_objects
+from .size import SizeDecision, decide_size, settle_sizes
 from .sphere import Sphere, fit_sphere_ransac, merge_spheres, sphere_overlap
 from .stage import SPOT_BODY_HEIGHT, attach_identities, build_models, load_track_clouds, model_workspace
 
 __all__ = ["AVOID_WEIGHT", "FIRM_READS", "MAX_REFIT_RISE", "MIN_HEIGHT_SHARE", "OVERLAP_TOLERANCE", "SIZE_CLASSES",
-           "SLIDE_STEP_M", "SPOT_BODY_HEIGHT", "Cuboid", "Observation", "Sphere", "TrackCloud", "attach_identities",
-           "build_models", "clean_points", "estimate_yaw", "fit_cuboid", "fit_sphere_ransac", "group_tracks",
-           "inside_track_boxes", "interpenetration", "load_track_clouds", "merge_spheres", "model_workspace",
-           "seen_apart", "sphere_overlap", "split_objects"]
+           "SLIDE_STEP_M", "SPOT_BODY_HEIGHT", "Cuboid", "Observation", "SizeDecision", "Sphere", "TrackCloud",
+           "attach_identities", "build_models", "clean_points", "decide_size", "estimate_yaw", "fit_cuboid",
+           "fit_sphere_ransac", "group_tracks", "inside_track_boxes", "interpenetration", "load_track_clouds", "merge_spheres", "model_workspace",
+           "seen_apart", "settle_sizes", "sphere_overlap", "split_objects"]

@@ -14,6 +14,7 @@ from .clouds import Observation, TrackCloud
 from .cuboid import fit_cuboid
 from .merge import _absorb_supported, _drop_non_containers, _separate, _size_hint, group_tracks, seen_apart
 from .points import _own_points
+from .size import seen_end, settle_sizes, size_fields
 from .sphere import merge_spheres
 
 SPOT_BODY_HEIGHT = 0.52  # m: Spot's body frame above the ground while walking
@@ -107,9 +108,15 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     fitted = [f for f in fitted if f[1] is not None]
     fitted = _absorb_supported(fitted, tracks, fit_group, apart)
     fitted = _separate(_drop_non_containers(fitted, tracks, ground_z), fit_group)
+
+    def observations(g):
+        return [o for i in g for o in tracks[i].observations]
+    # the size class from every class's fit among the other models, the codes as evidence
+    decided = settle_sizes(fitted, observations, lambda g: _size_hint([tracks[i] for i in g]), ground_z)
     models = []
-    for g, fit, _ in fitted:
-        models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points))
+    for g, fit, _, dec in decided:
+        models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points,
+                                  size=(dec, seen_end(fit, observations(g)))))
     log(f"model: {len(tracks)} track clouds -> {len(models)} container models ({cfg.kind})")
     return models
 
@@ -124,7 +131,7 @@ def _summed_votes(per_track) -> dict:
     return out
 
 
-def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> dict:
+def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None, size=None) -> dict:
     tags = _summed_votes((t.tag_votes, t.tag_id) for t in tracks)
     tag = max(tags, key=lambda k: (tags[k], -k)) if tags else None
     votes = _summed_votes((t.code_votes, t.iso_code) for t in tracks)
@@ -141,6 +148,9 @@ def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None) -> 
         d["footprint"] = fit.footprint().round(4).tolist()
         d["size"] = [float(v) for v in fit.size]
         d["uncertainty_m"] = round(fit.reported_uncertainty_m, 3)
+    if size is not None:
+        dec, end = size
+        d.update(size_fields(dec, end))
     return d
 
 

@@ -1,0 +1,170 @@
+"""The size class from the geometry, with the painted size-type code as evidence: the
+decision rule, occlusion by neighbours, and containers seen only by their door ends."""
+import numpy as np
+import pytest
+
+from vat.config import ModelConfig
+from vat.geometry import box_corners, transform_points
+from vat.iso6346 import SIZE_CLASSES
+from vat.model import build_models
+from vat.model.cuboid import _BoxViews, Occluder, _edge_weights, hidden_by
+from vat.model.size import decide_size
+
+from test_model import track
+
+
+def test_geometry_decides_without_a_code():
+    d = decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55})
+    assert (d.size_class, d.source, d.length_known, d.height_known) == ("20ft", "geometry", True, True)
+    assert d.margin == pytest.approx(0.2) and d.length_margin == pytest.approx(0.2 / 0.3)
+
+
+def test_an_undecided_length_is_unknown_and_drawn_short():
+    # 40 ft fits 2 % better: within FLAT_SHARE, as good as the 20 ft box
+    d = decide_size({"20ft": 0.51, "40ft": 0.50, "20ft_hc": 0.70, "40ft_hc": 0.69})
+    assert not d.length_known and d.height_known
+    assert d.size_class == "20ft" and d.source == "geometry"
+
+
+def test_a_code_fills_in_what_the_geometry_left_open():
+    d = decide_size({"20ft": 0.51, "40ft": 0.50, "20ft_hc": 0.70, "40ft_hc": 0.69}, code_class="40ft")
+    assert (d.size_class, d.source, d.length_known) == ("40ft", "code", True)
+    assert not d.code_conflict
+
+
+def test_a_code_that_agrees_with_the_geometry_is_both():
+    d = decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, code_class="20ft")
+    assert (d.size_class, d.source) == ("20ft", "both")
+
+
+def test_a_code_does_not_overrule_a_decided_geometry():
+    # a box spanning a neighbour read the neighbour's 45G1: the fit says 20 ft standard
+    d = decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, code_class="40ft_hc")
+    assert d.size_class == "20ft" and d.source == "geometry" and d.code_conflict
+    # height undecided, length decided against the code: the code still says high cube
+    d = decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.305, "40ft_hc": 0.55}, code_class="40ft_hc")
+    assert d.size_class == "20ft_hc" and d.source == "both" and d.code_conflict
+
+
+def test_hidden_by_a_box_between_camera_and_point():
+    occ = [Occluder((5.0, 0.0), 0.0, (2.0, 2.0, 2.6), 0.0)]
+    eyes = np.array([[0.0, 0.0, 1.0]])
+    pts = np.array([[8.0, 0.0, 1.0], [3.0, 0.0, 1.0], [8.0, 3.0, 1.0], [8.0, 0.0, 6.0], [5.0, 0.0, 1.0]])
+    assert hidden_by(eyes, pts, occ)[0].tolist() == [True, False, False, False, True]
+
+
+def _visible_box(ob, corners, neighbours):
+    """The track box a detector would draw: the bounding box of the container's image, the
+    parts hidden behind its neighbours left out (edges sampled every 0.1 m)."""
+    pts = _edge_weights(spacing=0.1, size=(np.linalg.norm(corners[1] - corners[0]),
+                                           np.linalg.norm(corners[3] - corners[0]), corners[4, 2])) @ corners
+    pts = pts[~hidden_by(ob.centre[None], pts, neighbours)[0]]
+    uv, valid = ob.camera.project(transform_points(ob.cam_from_world, pts))
+    uv = uv[valid]
+    if len(uv) < 2 or not valid.any():
+        return None
+    size = np.array([ob.camera.width, ob.camera.height], float)
+    lo, hi = np.clip(uv.min(axis=0), 0, size), np.clip(uv.max(axis=0), 0, size)
+    if (hi - lo < 1).any() or (lo[0] <= 0 and hi[0] >= size[0]):
+        return None
+    return np.r_[lo, hi]
+
+
+def _door_row(rng, sizes, gap=0.25, cam="c1"):
+    """Containers side by side, door ends 4 m from the route (y = 4), long axes along y, in
+    a tight row: the cameras see the door ends and what the neighbours leave in view."""
+    W = SIZE_CLASSES["20ft"][1]
+    xs = [2.0 + k * (W + gap) for k in range(len(sizes))]
+    boxes = [Occluder((x, 4.0 + SIZE_CLASSES[c][0] / 2), np.pi / 2, SIZE_CLASSES[c], 0.0) for x, c in zip(xs, sizes)]
+    tracks = []
+    for k, (x, cls) in enumerate(zip(xs, sizes)):
+        L, _, H = SIZE_CLASSES[cls]
+        t = track(rng, f"{cam}:{k}", (x, 4.0 + L / 2), np.pi / 2, cls, cam, xs=np.arange(-6, 14, 0.6))
+        corners = box_corners([x, 4.0 + L / 2, 0], SIZE_CLASSES[cls], np.pi / 2)
+        for ob in t.observations:
+            ob.box = _visible_box(ob, corners, boxes[:k] + boxes[k + 1:])
+        t.observations = [ob for ob in t.observations if ob.box is not None]
+        # the points: on the door end (the sides are seen at a grazing angle, if at all), up
+        # to its top rail
+        t.xyz = np.c_[rng.uniform(x - W / 2, x + W / 2, 300), np.full(300, 4.0), rng.uniform(0.2, H, 300)]
+        t.xyz += rng.normal(0, 0.02, t.xyz.shape)
+        t.point_ids = rng.integers(10 ** 6, 10 ** 7, 300)
+        tracks.append(t)
+    return xs, tracks
+
+
+def test_neighbours_hide_the_length_of_a_door_end():
+    """The far part of a container standing between neighbours of its length is hidden
+    behind them: the track boxes neither ask for it nor rule it out, so 20 ft and 40 ft
+    explain the door alike once the neighbours are occluders."""
+    rng = np.random.default_rng(7)
+    xs, tracks = _door_row(rng, ["40ft", "40ft", "40ft"])
+    views = _BoxViews(tracks[1].observations)
+    W = SIZE_CLASSES["20ft"][1]
+    occ = [Occluder((x, 4.0 + 12.192 / 2), np.pi / 2, (12.192, W, 2.591), 0.0) for x in (xs[0], xs[2])]
+    costs = {}
+    for cls in ("20ft", "40ft"):
+        L = SIZE_CLASSES[cls][0]
+        corners = box_corners([xs[1], 4.0 + L / 2, 0], SIZE_CLASSES[cls], np.pi / 2)
+        costs[cls] = (views.cost(corners), views.cost(corners, occ))
+    assert abs(costs["40ft"][1] - costs["20ft"][1]) < 0.02
+
+
+ROW = ["40ft", "40ft", "40ft_hc", "40ft"]
+
+
+def test_door_ends_in_a_row_without_codes_are_placed_by_their_ends():
+    rng = np.random.default_rng(3)
+    xs, tracks = _door_row(rng, ROW)
+    models = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][0])
+    assert len(models) == 4
+    for m, x, cls in zip(models, xs, ROW):
+        assert abs(m["center"][0] - x) < 0.15
+        assert m["height"] == ("high_cube" if cls.endswith("hc") else "standard")
+        assert m["size_source"] == "geometry"
+        if m["length"] == "unknown":
+            assert m["end_face"] is not None and abs(m["end_face"][1] - 4.0) < 0.15
+            assert m["size_class"].startswith("20ft")  # drawn as the shortest box behind the end
+        else:
+            assert m["size_class"] == cls
+    # the inner two stand between neighbours as long as they are: their length is hidden
+    assert models[1]["length"] == "unknown" and models[2]["length"] == "unknown"
+
+
+def test_door_ends_with_codes_take_the_code():
+    rng = np.random.default_rng(3)
+    xs, tracks = _door_row(rng, ROW)
+    for t, cls in zip(tracks, ROW):
+        code = {"40ft": "42G1", "40ft_hc": "45G1"}[cls]
+        t.size_type, t.size_type_votes = code, {code: 3}
+    models = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][0])
+    for m, x, cls in zip(models, xs, ROW):
+        L = SIZE_CLASSES[cls][0]
+        assert m["size_class"] == cls and m["length"] == cls[:4]
+        assert m["size_source"] in ("code", "both")
+        assert np.hypot(m["center"][0] - x, m["center"][1] - (4.0 + L / 2)) < 0.2
+
+
+def test_a_long_side_in_view_decides_the_length_without_a_code():
+    rng = np.random.default_rng(1)
+    t = track(rng, "c1:1", (5.0, 5.8), 0.0, "20ft", "c1")
+    m, = build_models([t], 0.0, ModelConfig(), log=lambda *a: None)
+    assert m["size_class"] == "20ft" and m["length"] == "20ft" and m["size_source"] == "geometry"
+    assert m["length_margin"] > 0.05 and m["end_face"] is None
+
+
+def test_the_height_needs_the_points_top_to_agree():
+    costs = {"20ft": 0.58, "40ft": 0.58, "20ft_hc": 0.54, "40ft_hc": 0.54}  # the fit: high cube by 7 %
+    # the points end at 2.55 m: below a standard roof, the fit's high cube is not borne out
+    d = decide_size(costs, top=2.55)
+    assert not d.height_known
+    d = decide_size(costs, code_class="40ft", top=2.55)
+    assert d.size_class == "40ft" and d.source == "code" and not d.code_conflict
+    # the points reach 2.88 m: high cube, decided, and a code saying standard does not overrule it
+    d = decide_size(costs, code_class="40ft", top=2.88)
+    assert d.height_known is True and d.size_class == "40ft_hc" and d.code_conflict
+    # the fit says standard, the points end at the standard roof: standard
+    d = decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, top=2.60)
+    assert d.height_known and d.size_class == "20ft"
+    # ... but points high above it leave the height open
+    assert not decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, top=2.85).height_known

@@ -1,0 +1,217 @@
+"""Which ISO 668 size class a container is: from the geometry, with the painted size-type
+code as evidence.
+
+The geometry says how well each class explains what was seen (``fit_cuboid(per_class=True)``:
+each class's best fit cost, points and track boxes, with the other containers as occluders).
+A class decides one of two things apart from the other: the length (20 ft, 6.06 m, or 40 ft,
+12.19 m) and the height (standard, 2.59 m, or high cube, 2.90 m).  Geometry decides one of
+them when the best class of the other value costs more than ``FLAT_SHARE`` (5 %) above the
+best: within that share, fits explain the evidence as well as each other (the same share
+makes a fit's position uncertainty, ``Cuboid.uncertainty_m``).  A door end seen head-on
+between neighbours shows nothing of the length; a face whose top edge was never seen
+nothing of the height.
+
+The code (``22G1``: 20 ft standard, ``45G1``: 40 ft high cube, ...) then overrules the
+geometry on what the geometry left undecided, and confirms what it decided where it
+agrees; where it disagrees with a decided geometry the geometry stands (a code read from a
+box that spans a neighbour, a misread) and the decision says so.  Where neither decides the
+length, it is unknown: the container is placed by the end face that was seen.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..iso6346 import SIZE_CLASSES
+from ..geometry import box_corners
+from .cuboid import AVOID_REACH_M, FLAT_SHARE, Cuboid, Occluder, _fine_weights, fit_cuboid, hidden_by
+
+
+def length_of(size_class: str) -> str:
+    return "40ft" if size_class.startswith("40") else "20ft"
+
+
+def is_high_cube(size_class: str) -> bool:
+    return size_class.endswith("_hc")
+
+
+def class_of(length: str, high_cube: bool) -> str:
+    return length + ("_hc" if high_cube else "")
+
+
+@dataclass
+class SizeDecision:
+    size_class: str  # the class of the box drawn (the best one where something is undecided)
+    source: str  # "code", "geometry" or "both"
+    length_known: bool
+    height_known: bool
+    margin: float | None  # the next class's cost above the best, as a share of the best
+    length_margin: float | None  # the same for the best class of the other length
+    height_margin: float | None  # and of the other height
+    code_class: str | None = None  # the class the size-type code gives, if read
+    code_conflict: bool = False  # the code disagreed with what the geometry decided
+
+
+def _margin(costs: dict, best: str, others) -> float | None:
+    rest = [costs[k] for k in others if k in costs]
+    if not rest:
+        return None
+    return (min(rest) - costs[best]) / max(costs[best], 1e-9)
+
+
+# The roof of a standard container is 2.591 m high, a high cube's 2.896 m (ISO 668); the
+# height halfway between tells which one the points' top is nearer.
+STANDARD_HEIGHT = SIZE_CLASSES["20ft"][2]
+HIGH_CUBE_HEIGHT = SIZE_CLASSES["20ft_hc"][2]
+ROOF_MIDWAY = (STANDARD_HEIGHT + HIGH_CUBE_HEIGHT) / 2
+
+
+def decide_size(class_costs: dict, code_class: str | None = None, flat: float = FLAT_SHARE,
+                top: float | None = None) -> SizeDecision:
+    """The size class from each class's fit cost (``class_costs``, lower is better) and the
+    class of the size-type code read on the container (``code_class``, or None).
+
+    ``top``: the height of the points' top above the ground (their 98th percentile, as for
+    ``MIN_HEIGHT_SHARE``).  The fit's cost can only say little against a taller box: a point
+    on a wall lies on it whatever the box's height, and only points above the roof cost, so
+    points' noise at the roof edge favours the taller box, and a track box drawn a little
+    high as well.  The points' top is the evidence the fit lacks: the roof edge (top rail,
+    corner castings) is where a wall's points end when it was seen.  So the height is
+    decided only where the fit and the points' top agree: high cube where the points reach
+    above ``ROOF_MIDWAY``, standard where they stay below it.  A roof edge never
+    reconstructed (points ending below the standard roof) leaves a fit for high cube
+    undecided: nothing says the wall ended there."""
+    costs = {k: float(v) for k, v in class_costs.items() if k in SIZE_CLASSES}
+    if not costs:
+        raise ValueError("no size class was fitted")
+    best = min(costs, key=costs.get)
+    geo_len, geo_hc = length_of(best), is_high_cube(best)
+    m_all = _margin(costs, best, [k for k in costs if k != best])
+    m_len = _margin(costs, best, [k for k in costs if length_of(k) != geo_len])
+    m_hgt = _margin(costs, best, [k for k in costs if is_high_cube(k) != geo_hc])
+    len_decided = m_len is not None and m_len > flat
+    hgt_decided = m_hgt is not None and m_hgt > flat
+    if hgt_decided and top is not None and (top >= ROOF_MIDWAY) != geo_hc:
+        hgt_decided = False  # the points' top says the other height, or nothing
+    if code_class not in SIZE_CLASSES:
+        # a length left unknown is drawn as the shortest box of the height: every
+        # container is at least that long behind the end face that was seen
+        cls = best if len_decided else class_of("20ft", geo_hc)
+        return SizeDecision(cls if cls in costs else best, "geometry", len_decided, hgt_decided, m_all, m_len, m_hgt)
+    code_len, code_hc = length_of(code_class), is_high_cube(code_class)
+    conflict = (len_decided and code_len != geo_len) or (hgt_decided and code_hc != geo_hc)
+    length = geo_len if len_decided else code_len
+    high_cube = geo_hc if hgt_decided else code_hc
+    cls = class_of(length, high_cube)
+    if cls not in costs:  # the class the code gives was not fitted: keep the geometry's
+        cls = best
+    # where the code alone fixed something the geometry left open, the code is the source;
+    # where the geometry decided both and the code agrees, both are
+    if conflict:
+        source = "geometry" if len_decided and hgt_decided else "both"
+    elif len_decided and hgt_decided:
+        source = "both"
+    else:
+        source = "code"
+    return SizeDecision(cls, source, True, True, m_all, m_len, m_hgt, code_class, conflict)
+
+
+def seen_end(fit: Cuboid, observations: list) -> np.ndarray:
+    """Centre (x, y, z) of the box's end face that looks towards the cameras that saw it."""
+    axis = np.array([np.cos(fit.yaw), np.sin(fit.yaw)])
+    eyes = np.array([o.centre[:2] for o in observations]) if observations else fit.centre[None, :2] + axis
+    sign = 1.0 if float(np.mean((eyes - fit.centre[:2]) @ axis)) >= 0 else -1.0
+    xy = fit.centre[:2] + sign * axis * fit.size[0] / 2
+    return np.array([xy[0], xy[1], fit.centre[2]])
+
+
+def _could_fill(fit: Cuboid, dec: SizeDecision, observations: list) -> Occluder:
+    """The space a model may fill as an occluder of others: its box, and where its length
+    (height) is unknown, the longest (highest) box behind the end face that was seen, since
+    what stands there may be it."""
+    L, W, H = fit.size
+    if dec.length_known and dec.height_known:
+        return Occluder.of(fit)
+    L2 = L if dec.length_known else max(v[0] for v in SIZE_CLASSES.values())
+    H2 = H if dec.height_known else max(v[2] for v in SIZE_CLASSES.values())
+    end = seen_end(fit, observations)[:2]
+    axis = np.array([np.cos(fit.yaw), np.sin(fit.yaw)])
+    sign = 1.0 if float((end - fit.centre[:2]) @ axis) >= 0 else -1.0
+    c = end - sign * axis * L2 / 2
+    return Occluder((float(c[0]), float(c[1])), float(fit.yaw), (L2, W, H2), float(fit.ground_z))
+
+
+def _may_hide(o: Occluder, fit: Cuboid, observations: list) -> bool:
+    """Whether box ``o`` hides any part of the biggest box behind ``fit``'s seen end face
+    from the cameras that saw it (then a change of ``o`` may change ``fit``'s decision)."""
+    if not observations:
+        return False
+    big = _could_fill(fit, SizeDecision(fit.size_class, "geometry", False, False, None, None, None), observations)
+    corners = box_corners([big.centre_xy[0], big.centre_xy[1], big.ground_z], big.size, big.yaw)
+    eyes = np.array([ob.centre for ob in observations[:: max(1, len(observations) // 24)]])
+    return bool(hidden_by(eyes, _fine_weights(corners) @ corners, [o]).any())
+
+
+def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, rounds: int = 3) -> list:
+    """The size class of every model ``(group, fit, points)`` in ``fitted``, decided from
+    every class's fit with the other models as occluders (``decide_size``); returns
+    ``(group, fit, points, SizeDecision)``, the fit replaced by the decided class's where
+    that differs.  ``observations_of(group)``: the group's track boxes;
+    ``code_class_of(group)``: the class its size-type codes give (or None).
+
+    What a model hides depends on its own size: a door end between neighbours whose
+    lengths are unknown may be hidden behind them as far as a 40 ft box reaches.  So the
+    decisions are repeated (up to ``rounds`` times) with the models left undecided as the
+    biggest box they may be (``_could_fill``), for the models near one that changed."""
+    obs = [observations_of(g) for g, _, _ in fitted]
+    codes = [code_class_of(g) for g, _, _ in fitted]
+    occ = [Occluder.of(f) for _, f, _ in fitted]
+    out: list = [None] * len(fitted)
+    todo = set(range(len(fitted)))
+    for _ in range(rounds):
+        changed = []
+        for k in sorted(todo):
+            g, fit, pts = fitted[k]
+            others = [m for m in range(len(fitted)) if m != k]
+            res = fit_cuboid(pts, obs[k], ground_z, avoid=[fitted[m][1].footprint() for m in others],
+                             occluders=[occ[m] for m in others], per_class=True)
+            if res is None or not res.class_costs:
+                known = codes[k] == fit.size_class
+                dec = SizeDecision(fit.size_class, "code" if known else "geometry", known, known, None, None, None,
+                                   codes[k])
+                out[k] = (g, fit, pts, dec)
+                continue
+            top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
+            dec = decide_size(res.class_costs, codes[k], top=top)
+            new = fit if dec.size_class == fit.size_class else res.alternatives[dec.size_class]
+            out[k] = (g, new, pts, dec)
+            could = _could_fill(new, dec, obs[k])
+            if could != occ[k]:
+                occ[k] = could
+                changed.append(k)
+        if not changed:
+            break
+        # only where a changed box may hide part of a model's biggest box from its cameras
+        todo = {m for m in range(len(fitted)) for k in changed if m != k
+                and np.linalg.norm(fitted[m][1].centre[:2] - np.asarray(occ[k].centre_xy)) < AVOID_REACH_M
+                and _may_hide(occ[k], out[m][1], obs[m])}
+        if not todo:
+            break
+    return out
+
+
+def size_fields(dec: SizeDecision, end) -> dict:
+    """What a model (``models.json``) says of its size: where the class came from (``size_source``: code,
+    geometry or both), how sure (``size_margin``: the next class's fit cost above the best,
+    as a share of it), and the length and height, "unknown" where neither the geometry nor
+    a code decided them; a model of unknown length is placed by the end face that was seen
+    (``end_face``)."""
+    def r(v):
+        return None if v is None else round(float(v), 3)
+    return {"size_source": dec.source, "size_margin": r(dec.margin), "length_margin": r(dec.length_margin),
+            "height_margin": r(dec.height_margin), "size_code_class": dec.code_class,
+            "size_code_conflict": bool(dec.code_conflict),
+            "length": length_of(dec.size_class) if dec.length_known else "unknown",
+            "height": ("high_cube" if is_high_cube(dec.size_class) else "standard") if dec.height_known else "unknown",
+            "end_face": None if dec.length_known else [round(float(v), 4) for v in end]}
