@@ -71,3 +71,29 @@ def test_evaluate_workspace_writes_metrics(tmp_path):
     (tmp_path / "inventory.json").write_text('{"containers": [{"center": "here"}]}')
     with pytest.raises(VatError, match="center"):
         evaluate_workspace(tmp_path, log=lambda *a: None)
+
+
+def test_a_model_of_unknown_length_is_scored_by_its_end_face():
+    """A 40 ft container seen only by its door end, drawn as the 20 ft box behind the door:
+    its centre is 3 m short, its end face in place; the size counts as unknown, not right."""
+    L40, L20 = 12.192, 6.058
+    cs = [{"id": "A1", "center": [0.0, 4.0 + L40 / 2, 1.3], "yaw_deg": 90.0, "tag_id": None, "code": None,
+           "size_class": "40ft", "size": [L40, 2.438, 2.591],
+           "footprint": footprint((0.0, 4.0 + L40 / 2), L40, 2.438, np.radians(90)).tolist()},
+          {"id": "B1", "center": [10.0, 5.0, 1.3], "yaw_deg": 0.0, "tag_id": None, "code": None,
+           "size_class": "20ft", "size": [L20, 2.438, 2.591],
+           "footprint": footprint((10.0, 5.0), L20, 2.438, 0.0).tolist()}]
+    short = model(0.05, 4.0 + L20 / 2, 90)
+    short.update(size_class="20ft", length="unknown", end_face=[0.05, 4.02, 1.3])
+    known = model(10.0, 5.0, 0)
+    known.update(size_class="20ft", length="20ft")
+    m = score_inventory([short, known], cs, [])
+    assert m["LA"] == 1 and m["size_class_right"] == 1 and m["size_class_unknown"] == 1
+    a1 = next(r for r in m["per_asset"] if r["id"] == "A1")
+    assert a1["length_found"] == "unknown" and a1["position_error_m"] == pytest.approx(np.hypot(0.05, 0.02), abs=1e-3)
+    # without the flag the same model is 3 m off and its size wrong
+    del short["length"]
+    m = score_inventory([short, known], cs, [])
+    a1 = next(r for r in m["per_asset"] if r["id"] == "A1")
+    assert a1["position_error_m"] == pytest.approx((L40 - L20) / 2, abs=0.06) and m["size_class_unknown"] == 0
+    assert "length unknown" not in format_inventory_table(m)

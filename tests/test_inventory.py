@@ -32,7 +32,11 @@ def test_inventory_files(tiny_workspace, tmp_path):
     with pytest.raises(VatError, match="run `vat model` first"):
         write_inventory(ws, log=lambda *a: None)
     truth, tags, _ = load_truth(ws)
-    (ws / "models.json").write_text(json.dumps({"kind": "cuboid", "containers": models_from_truth(truth)}))
+    models = models_from_truth(truth)
+    models[0].update(size_source="code", size_margin=0.02, length="20ft", height="standard", end_face=None)
+    models[1].update(size_source="geometry", size_margin=0.01, length="unknown", height="standard",
+                     end_face=[1.5, 2.5, 1.3])
+    (ws / "models.json").write_text(json.dumps({"kind": "cuboid", "containers": models}))
     items = write_inventory(ws, log=lambda *a: None)
     inv = json.loads((ws / "inventory.json").read_text())
     assert inv["count"] == 2 and inv["frame"] == "vision"
@@ -48,6 +52,13 @@ def test_inventory_files(tiny_workspace, tmp_path):
     assert len(mesh.triangles) == 24  # two boxes
     lines = o3d.io.read_line_set(str(ws / "export" / "trajectory.ply"))
     assert len(lines.lines) == 5
+    # the size: where it came from, how sure, the length (unknown: placed by the end face)
+    for key in ("size_source", "size_margin", "length", "height", "end_face"):
+        assert key in inv["containers"][0]
+    assert rows[0]["size_source"] == "code" and rows[0]["length"] == "20ft" and rows[0]["end_face_x"] == ""
+    assert rows[1]["length"] == "unknown" and float(rows[1]["end_face_x"]) == pytest.approx(1.5)
+    assert gj["features"][1]["properties"]["length"] == "unknown"
+    assert gj["features"][0]["properties"]["size_source"] == "code"
     # the perfect inventory scores perfectly
     m = score_inventory(inv["containers"], truth, tags)
     assert m["LA"] == 1 and m["IDA"] == 1 and m["LAGT"] == 1 and m["DM"] == 0 and m["codes_read"] == 2

@@ -12,7 +12,12 @@ plus the count error (models - assets), false containers (models on no asset), t
 position error (m, footprint centres in the ground plane), the mean heading error
 (degrees, modulo 180) and the size-class accuracy (localized assets whose model has the
 true size class, 20ft | 40ft | 40ft_hc, / localized assets: ``size_class_right``,
-``size_class_accuracy``; per asset ``size_class`` and ``size_class_found``).
+``size_class_accuracy``; per asset ``size_class`` and ``size_class_found``).  A model whose
+length the inventory marks ``unknown`` (a door end seen head-on, no size-type code read)
+counts in ``size_class_unknown``, not as right, and is placed by the end face it shows
+(``end_face``): its position error is the distance from that to the nearer of the true
+container's end faces, where its centre, which assumes the shortest length, would be off
+by the length it could not see.
 
 A model belongs to the asset whose footprint lies nearest its centre, if that is within
 ``EvaluateConfig.match_gate_m``; of several models on one asset, the nearest to its centre
@@ -89,11 +94,16 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
     for k, t in enumerate(truth_containers):
         row = {"id": t["id"], "localized": k in primary, "model": None, "position_error_m": None,
                "heading_error_deg": None, "tag_id": t.get("tag_id"), "tag_found": None, "code": t.get("code"),
-               "code_found": None, "size_class": t.get("size_class"), "size_class_found": None}
+               "code_found": None, "size_class": t.get("size_class"), "size_class_found": None,
+               "length_found": None, "size_source": None}
         if k in primary:
             m = models[primary[k]]
             row["model"] = m.get("id", primary[k])
             e = float(np.linalg.norm(np.asarray(m["center"], float)[:2] - np.asarray(t["center"][:2])))
+            row["length_found"] = m.get("length")
+            row["size_source"] = m.get("size_source")
+            if m.get("length") == "unknown" and m.get("end_face") and t.get("size") and t.get("yaw_deg") is not None:
+                e = _end_face_error(m["end_face"], t)
             row["position_error_m"] = round(e, 4)
             pos_err.append(e)
             if m.get("heading_deg") is not None:
@@ -112,7 +122,9 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         per_asset.append(row)
     coded = [t for t in truth_containers if t.get("code")]
     codes_read = sum(1 for r in per_asset if r["code"] and r["code_found"] == r["code"])
-    size_right = sum(1 for r in per_asset if r["localized"] and r["size_class"] and r["size_class_found"] == r["size_class"])
+    size_right = sum(1 for r in per_asset if r["localized"] and r["size_class"] and r["size_class_found"] == r["size_class"]
+                     and r.get("length_found") != "unknown")
+    size_unknown = sum(1 for r in per_asset if r["localized"] and r.get("length_found") == "unknown")
     return {
         "assets": n, "models": len(models),
         "LA": len(primary) / n if n else 0.0, "localized": len(primary),
@@ -123,8 +135,20 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         "mean_position_error_m": float(np.mean(pos_err)) if pos_err else None,
         "mean_heading_error_deg": float(np.mean(head_err)) if head_err else None,
         "size_class_right": size_right, "size_class_accuracy": size_right / len(primary) if primary else None,
+        "size_class_unknown": size_unknown,
         "per_asset": per_asset,
     }
+
+
+def _end_face_error(end_face, truth: dict) -> float:
+    """Ground-plane distance from a model's end face centre to the nearer end face of the
+    true container (``center``, ``yaw_deg``, ``size`` [L, W, H])."""
+    L = float(truth["size"][0])
+    a = np.radians(float(truth["yaw_deg"]))
+    axis = np.array([np.cos(a), np.sin(a)])
+    c = np.asarray(truth["center"][:2], float)
+    p = np.asarray(end_face[:2], float)
+    return float(min(np.linalg.norm(p - (c + sgn * axis * L / 2)) for sgn in (1.0, -1.0)))
 
 
 def _fmt(v, frac_of=None):
@@ -146,7 +170,9 @@ def format_inventory_table(m: dict, weather: str | None = None) -> str:
             ("false containers", str(m["false_containers"]), None),
             ("ISO codes read", f"{m['codes_read']}/{m['coded']}", None),
             ("mean position error (m)", _fmt(m["mean_position_error_m"]), None),
-            ("mean heading error (deg)", _fmt(m["mean_heading_error_deg"]), None)]
+            ("mean heading error (deg)", _fmt(m["mean_heading_error_deg"]), None),
+            ("size class right", f"{m.get('size_class_right', 0)}/{m['localized']}"
+             + (f" ({m['size_class_unknown']} length unknown)" if m.get("size_class_unknown") else ""), None)]
     for name, ours, theirs in rows:
         lines.append(f"{name:<26}{ours:>10}{(theirs or '-'):>22}")
     return "\n".join(lines)

@@ -11,6 +11,14 @@ Per container: its id, AprilTag ID and/or ISO 6346 code (with the number of fram
 it: a code read once is a weaker claim than one read in several frames), centre (x, y, z), size class,
 heading (degrees, counter-clockwise from the vision x axis, modulo 180), footprint polygon,
 number of points, the tracks and cameras that saw it, first and last frame, uncertainty (m).
+The size: ``size_source`` (``code``: the painted size-type code decided what the geometry
+left open; ``geometry``: the fit alone, no code read or the code disagreed with what the
+fit decided; ``both``: the fit decided and the code agrees), ``size_margin`` (how sure: the
+next size class's fit cost above the best, as a share of the best; ``length_margin`` and
+``height_margin`` the same for the other length and height), ``length`` (``20ft``,
+``40ft`` or ``unknown``) and ``height`` (``standard``, ``high_cube`` or ``unknown``).  A
+container of unknown length (a door end seen head-on, no code read) is drawn as the
+shortest box behind the end face it shows, ``end_face`` (x, y, z): that is where it is.
 """
 from __future__ import annotations
 
@@ -25,7 +33,10 @@ from .io import atomic_path, read_cloud_ply, write_json, write_text
 from .workspace import Workspace, read_cloud_index, read_models
 
 CSV_FIELDS = ["id", "tag_id", "iso_code", "iso_code_votes", "x", "y", "z", "size_class", "heading_deg", "n_points", "cameras",
-              "tracks", "first_frame", "last_frame", "uncertainty_m"]
+              "tracks", "first_frame", "last_frame", "uncertainty_m", "size_source", "size_margin", "length", "height",
+              "end_face_x", "end_face_y"]
+SIZE_FIELDS = ("size_source", "size_margin", "length_margin", "height_margin", "length", "height", "end_face",
+               "size_code_class", "size_code_conflict")
 
 _PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180],
                      [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212], [0, 128, 128],
@@ -54,6 +65,7 @@ def write_inventory(workspace, log=print) -> list[dict]:
         items.append({k: m.get(k) for k in ("id", "tag_id", "iso_code", "iso_code_votes", "center", "size_class", "heading_deg",
                                             "footprint", "size", "radius", "n_points", "tracks", "cameras",
                                             "first_frame", "last_frame", "uncertainty_m")})
+        items[-1].update({k: m.get(k) for k in SIZE_FIELDS})
     inv = {"frame": "vision", "units": "m", "model_kind": doc.get("kind"), "count": len(items), "containers": items}
     write_json(Workspace(ws).inventory, inv)
 
@@ -66,7 +78,10 @@ def write_inventory(workspace, log=print) -> list[dict]:
                     it.get("iso_code_votes") or 0, x, y, z,
                     it["size_class"] or "", "" if it["heading_deg"] is None else it["heading_deg"], it["n_points"],
                     " ".join(it["cameras"] or []), " ".join(it["tracks"] or []), it["first_frame"], it["last_frame"],
-                    "" if it["uncertainty_m"] is None else it["uncertainty_m"]])
+                    "" if it["uncertainty_m"] is None else it["uncertainty_m"],
+                    it.get("size_source") or "", "" if it.get("size_margin") is None else it["size_margin"],
+                    it.get("length") or "", it.get("height") or "",
+                    *(it["end_face"][:2] if it.get("end_face") else ("", ""))])
     write_text(ws / "inventory.csv", buf.getvalue())
 
     features = []
@@ -78,7 +93,7 @@ def write_inventory(workspace, log=print) -> list[dict]:
         else:
             geom = {"type": "Point", "coordinates": [float(it["center"][0]), float(it["center"][1])]}
         props = {k: it[k] for k in ("id", "tag_id", "iso_code", "size_class", "heading_deg", "n_points",
-                                    "uncertainty_m")}
+                                    "uncertainty_m", "size_source", "size_margin", "length", "height", "end_face")}
         features.append({"type": "Feature", "geometry": geom, "properties": props})
     write_json(ws / "inventory.geojson", {"type": "FeatureCollection", "features": features,
                                           "properties": {"frame": "vision", "units": "m"}})
