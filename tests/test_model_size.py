@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from vat.config import ModelConfig
-from vat.geometry import box_corners, transform_points
+from vat.geometry import box_corners, heading_error_deg, transform_points
 from vat.iso6346 import SIZE_CLASSES
 from vat.model import build_models
 from vat.model.cuboid import _BoxViews, Occluder, _edge_weights, hidden_by
@@ -168,3 +168,65 @@ def test_the_height_needs_the_points_top_to_agree():
     assert d.height_known and d.size_class == "20ft"
     # ... but points high above it leave the height open
     assert not decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, top=2.85).height_known
+
+
+def _second_row(rng, near_cls, far_cls, route=np.arange(-8, 6, 0.6)):
+    """A container (``near_cls``) with its long side 4 m from the route, and behind it, 0.3 m
+    further, a second-row container (``far_cls``) flush with it at its -x end: from the
+    route (which ends before either's +x end) the far one shows only its -x end face and
+    what the near one leaves in view."""
+    W = SIZE_CLASSES["20ft"][1]
+    Ln, Lf = SIZE_CLASSES[near_cls][0], SIZE_CLASSES[far_cls][0]
+    x0 = 5.0 - SIZE_CLASSES["20ft"][0] / 2
+    near, far = (x0 + Ln / 2, 4.0 + W / 2), (x0 + Lf / 2, 4.0 + W + 0.3 + W / 2)
+    boxes = [Occluder(near, 0.0, SIZE_CLASSES[near_cls], 0.0), Occluder(far, 0.0, SIZE_CLASSES[far_cls], 0.0)]
+    tracks = []
+    for k, (c, cls) in enumerate(((near, near_cls), (far, far_cls))):
+        for cam in ("c1", "c2"):
+            t = track(rng, f"{cam}:{k}", c, 0.0, cls, cam, xs=route)
+            corners = box_corners([c[0], c[1], 0], SIZE_CLASSES[cls], 0.0)
+            for ob in t.observations:
+                ob.box = _visible_box(ob, corners, boxes[:k] + boxes[k + 1:])
+            t.observations = [ob for ob in t.observations if ob.box is not None]
+            if k == 1:  # the far one's points: its -x end face, up to the top rail
+                H = SIZE_CLASSES[cls][2]
+                t.xyz = np.c_[np.full(300, x0), rng.uniform(c[1] - W / 2, c[1] + W / 2, 300), rng.uniform(0.2, H, 300)]
+                t.xyz += rng.normal(0, 0.02, t.xyz.shape)
+                t.point_ids = rng.integers(10 ** 6, 10 ** 7, 300)
+            if len(t.observations) >= 3:
+                tracks.append(t)
+    return near, far, x0, tracks
+
+
+@pytest.mark.parametrize("far_cls", ["20ft", "40ft_hc"])
+def test_a_second_row_container_seen_by_its_end_is_a_container(far_cls):
+    """Behind the near container, the far one is seen only by its end face: it is modelled
+    on its own, turned as its end says (not as a long side lying across the row), and where
+    a longer box would have shown beyond the near one's end, its length is decided."""
+    rng = np.random.default_rng(5)
+    near, far, x0, tracks = _second_row(rng, "20ft", far_cls)
+    assert {t.name.split(":")[1] for t in tracks} == {"0", "1"}
+    models = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][1])
+    assert len(models) == 2
+    for m, c in zip(models, (near, far)):
+        assert np.hypot(m["center"][0] - c[0], m["center"][1] - c[1]) < 0.2
+        assert heading_error_deg(np.radians(m["heading_deg"]), 0.0) < 2.0
+    assert models[1]["size_class"] == far_cls and models[1]["length"] == far_cls[:4]
+
+
+def test_a_second_row_container_behind_a_longer_one_has_an_unknown_length():
+    rng = np.random.default_rng(6)
+    near, far, x0, tracks = _second_row(rng, "40ft", "20ft")
+    models = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][1])
+    assert len(models) == 2
+    m = models[1]
+    assert m["length"] == "unknown" and m["size_class"] == "20ft"
+    assert np.hypot(m["end_face"][0] - x0, m["end_face"][1] - far[1]) < 0.2
+    assert heading_error_deg(np.radians(m["heading_deg"]), 0.0) < 2.0
+    # with its size-type code read, it is placed whole
+    for t in tracks:
+        if t.name.endswith(":1"):
+            t.size_type, t.size_type_votes = "22G1", {"22G1": 3}
+    m = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][1])[1]
+    assert m["length"] == "20ft" and m["size_source"] == "code"
+    assert np.hypot(m["center"][0] - far[0], m["center"][1] - far[1]) < 0.2

@@ -295,7 +295,7 @@ def interpenetration(fp: np.ndarray, others: list) -> float:
 
 def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0,
                size_class: str | None = None, avoid: list | None = None, occluders: list | None = None,
-               per_class: bool = False) -> Cuboid | None:
+               per_class: bool = False, seeds: list | None = None) -> Cuboid | None:
     """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
 
     Candidates (size class x the two axis assignments x face positions) are ranked by the
@@ -307,8 +307,9 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     (``interpenetration``).  ``occluders``: other containers' boxes that may hide part of
     this one from the cameras (``_BoxViews.cost``).  With ``per_class`` every size class is
     refined, not only the winner's, and ``Cuboid.alternatives`` holds the best fit of each
-    (what ``vat.model.size`` decides the class from).  ``Cuboid.cost`` is the fit's cost
-    without the ``avoid`` term."""
+    (what ``vat.model.size`` decides the class from).  ``seeds``: (centre_xy, yaw, size
+    class) of earlier fits, candidates too (a refit is then never worse than they are).
+    ``Cuboid.cost`` is the fit's cost without the ``avoid`` term."""
     if len(xyz) < 6:
         return None
     yaw0 = estimate_yaw(xyz[:, :2])
@@ -363,6 +364,7 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
         if len({round(float(y), 6) for _, _, y in picked}) == 1:
             picked += [next(r for r in ranked if abs(r[2] - picked[0][2]) > 1e-6)]
         shortlist += [(ctr, yaw, cls) for _, ctr, yaw in picked]
+    shortlist += [(np.asarray(c, float)[:2], float(y), k) for c, y, k in (seeds or []) if k in classes]
     # Only the occluders that hide part of some candidate from some camera count (a box far
     # off or behind the cameras changes nothing, and testing it in every view is costly).
     if occluders_given:

@@ -175,7 +175,8 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
             g, fit, pts = fitted[k]
             others = [m for m in range(len(fitted)) if m != k]
             res = fit_cuboid(pts, obs[k], ground_z, avoid=[fitted[m][1].footprint() for m in others],
-                             occluders=[occ[m] for m in others], per_class=True)
+                             occluders=[occ[m] for m in others], per_class=True,
+                             seeds=[(fit.centre[:2], fit.yaw, fit.size_class)])
             if res is None or not res.class_costs:
                 known = codes[k] == fit.size_class
                 dec = SizeDecision(fit.size_class, "code" if known else "geometry", known, known, None, None, None,
@@ -184,7 +185,10 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
                 continue
             top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
             dec = decide_size(res.class_costs, codes[k], top=top)
-            new = fit if dec.size_class == fit.size_class else res.alternatives[dec.size_class]
+            # the decided class's fit among the others (the earlier fit was a candidate): a
+            # face that the fit without occluders took for a long side, since the track
+            # boxes did not show the rest hidden behind a neighbour, may turn to an end here
+            new = res.alternatives[dec.size_class]
             out[k] = (g, new, pts, dec)
             could = _could_fill(new, dec, obs[k])
             if could != occ[k]:
