@@ -166,9 +166,8 @@ class Workers:
         try:
             for fut in as_completed(futures):
                 k = index[fut.key]
-                if fut.status == "error":
-                    fut.result()  # raises the task's exception here (a VatError crosses intact)
-                out[k] = fut.result()
+                out[k] = fut.result()  # a task's exception is raised here (a VatError crosses intact)
+                fut.release()  # the worker may forget the task, its arguments and its result
                 done += sizes[k]
                 if time.time() - last >= every and done < total:
                     last = time.time()

@@ -3,6 +3,7 @@ matching, triangulation, bundle adjustment, filtering), and writing ``sparse/`` 
 ``clouds/``."""
 from __future__ import annotations
 
+import copy
 import shutil
 import tempfile
 import time
@@ -186,11 +187,14 @@ def match_chunk(workspace: str, pairs: list, views: dict, cfg, opts: dict) -> li
 
     from ..parallel import worker_cache
     survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
-    for v in views.values():
-        if v.desc is None:
-            v.desc = load_descriptors(v.desc_file)
+    loaded = {}  # this task's own copies: the views it was given stay as they came (no descriptors)
+    for li, v in views.items():
+        w = copy.copy(v)
+        if w.desc is None:
+            w.desc = load_descriptors(v.desc_file)
+        loaded[li] = w
     matcher = cv2.BFMatcher(cv2.NORM_L2)
-    return [match_pair(views[a], views[a].members[ka], views[b], views[b].members[kb], survey, cfg, opts, matcher)
+    return [match_pair(loaded[a], loaded[a].members[ka], loaded[b], loaded[b].members[kb], survey, cfg, opts, matcher)
             for a, b, ka, kb in pairs]
 
 
