@@ -183,8 +183,6 @@ def match_chunk(workspace: str, pairs: list, views: dict, cfg, opts: dict) -> li
     """One task: :func:`match_pair` for ``pairs`` [(image a, image b, track a, track b)];
     ``views`` holds those images without descriptors, read here from their files; returns
     the (M, 2) match arrays in order."""
-    import cv2
-
     from ..parallel import worker_cache
     survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
     loaded = {}  # this task's own copies: the views it was given stay as they came (no descriptors)
@@ -193,8 +191,7 @@ def match_chunk(workspace: str, pairs: list, views: dict, cfg, opts: dict) -> li
         if w.desc is None:
             w.desc = load_descriptors(v.desc_file)
         loaded[li] = w
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    return [match_pair(loaded[a], loaded[a].members[ka], loaded[b], loaded[b].members[kb], survey, cfg, opts, matcher)
+    return [match_pair(loaded[a], loaded[a].members[ka], loaded[b], loaded[b].members[kb], survey, cfg, opts)
             for a, b, ka, kb in pairs]
 
 
