@@ -119,19 +119,24 @@ def _cloud(path):
 
 
 def test_one_worker_and_two_workers_make_the_same_survey(tiny_workspace, tmp_path):
-    """The whole pipeline on a one-worker and a two-worker local cluster: every artifact the
-    same (detections, tracks, tags, codes, models, inventory byte for byte; the points
-    within bundle adjustment's float noise)."""
+    """The whole pipeline on the one-worker cluster vat starts and on a two-worker cluster
+    started here and named by ``parallel.scheduler`` (as a remote one would be): every
+    artifact the same (detections, tracks, tags, codes, models, inventory byte for byte;
+    the points within bundle adjustment's float noise)."""
+    import logging
     runs = {}
-    for n in (1, 2):
-        ws = tmp_path / f"w{n}"
-        ws.mkdir()
-        (ws / "survey").symlink_to(tiny_workspace / "survey")
-        logs = []
-        report = pipeline.run(ws, load_config(overrides=[f"parallel.workers={n}"]), log=logs.append)
-        assert all(report[s] == "ran" for s in pipeline.PIPELINE)
-        assert any(f"{n} worker processes" in line for line in logs)
-        runs[n] = ws
+    with dd.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
+                         silence_logs=logging.ERROR) as cluster:
+        for n, settings in ((1, ["parallel.workers=1"]), (2, [f"parallel.scheduler={cluster.scheduler_address}"])):
+            ws = tmp_path / f"w{n}"
+            ws.mkdir()
+            (ws / "survey").symlink_to(tiny_workspace / "survey")
+            logs = []
+            report = pipeline.run(ws, load_config(overrides=settings), log=logs.append)
+            assert all(report[s] == "ran" for s in pipeline.PIPELINE)
+            assert any("1 worker processes" in line for line in logs) if n == 1 else \
+                any("connected to the Dask scheduler" in line and "(2 workers)" in line for line in logs)
+            runs[n] = ws
     a, b = runs[1], runs[2]
     for rel in ["detections", "tracks"]:
         for f in sorted((a / rel).glob("c*.*")):
