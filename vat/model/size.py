@@ -3,10 +3,10 @@ code as evidence.
 
 The geometry says how well each class explains what was seen (``fit_cuboid(per_class=True)``:
 each class's best fit cost, points and track boxes, with the other containers as occluders).
-A class decides one of two things apart from the other: the length (20 ft, 6.06 m, or 40 ft,
-12.19 m) and the height (standard, 2.59 m, or high cube, 2.90 m).  Geometry decides one of
-them when the best class of the other value costs more than ``FLAT_SHARE`` (5 %) above the
-best: within that share, fits explain the evidence as well as each other (the same share
+A class is two things, decided apart: the length (20 ft, 6.06 m, or 40 ft, 12.19 m) and the
+height (standard, 2.59 m, or high cube, 2.90 m).  The geometry decides one of them when the
+best class of the other value costs more than ``FLAT_SHARE`` (5 %) above the best (and, for
+the height, the points' top agrees: ``decide_size``): within that share, fits explain the evidence as well as each other (the same share
 makes a fit's position uncertainty, ``Cuboid.uncertainty_m``).  A door end seen head-on
 between neighbours shows nothing of the length; a face whose top edge was never seen
 nothing of the height.
@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..iso6346 import SIZE_CLASSES
 from ..geometry import box_corners
+from ..iso6346 import SIZE_CLASSES
 from .cuboid import AVOID_REACH_M, FLAT_SHARE, Cuboid, Occluder, _fine_weights, fit_cuboid, hidden_by
 
 
@@ -185,10 +185,15 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
                 continue
             top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
             dec = decide_size(res.class_costs, codes[k], top=top)
-            # the decided class's fit among the others (the earlier fit was a candidate): a
-            # face that the fit without occluders took for a long side, since the track
-            # boxes did not show the rest hidden behind a neighbour, may turn to an end here
-            new = res.alternatives[dec.size_class]
+            # The decided class's fit among the others (the earlier fit was a candidate) where
+            # it turns the box: a face that the fit without occluders took for a long side,
+            # since the track boxes did not show the rest hidden behind a neighbour, turns to
+            # an end here.  Of the same class and axes, the earlier fit stays: the occluded
+            # image is cut between edge samples 0.5 m apart, and on the thesis surveys it
+            # moved R1 (behind the car) from 0.02 m to 0.16 m off.
+            alt = res.alternatives[dec.size_class]
+            turned = abs(np.sin(alt.yaw - fit.yaw)) > np.sin(np.radians(45))
+            new = alt if (dec.size_class != fit.size_class or turned) else fit
             out[k] = (g, new, pts, dec)
             could = _could_fill(new, dec, obs[k])
             if could != occ[k]:
