@@ -28,6 +28,7 @@ class ImageData:
     area: float = 1.0               # image width * height, pixels
     rgb: np.ndarray = None          # (N, 3) uint8 colour at each keypoint (bilinear)
     desc_file: str = None           # where ``desc`` waits on disk for the matching tasks (.npy)
+    owners: dict = None             # feature index -> tracks holding it (see ``owners``)
 
 
 def _enlarge(box, margin, w, h):
@@ -172,6 +173,13 @@ def extract_features(images: list[ImageData], survey: Survey, opts: dict, log=pr
             im.desc = np.empty((0, 128), np.float32)
 
 
-def _in_sorted(arr, v):
-    j = np.searchsorted(arr, v)
-    return j < len(arr) and arr[j] == v
+def owners(im: ImageData) -> dict:
+    """Feature index -> the tracks whose enlarged box holds it, in ``im.members`` order
+    (built once per image: the inverse of ``members``)."""
+    if im.owners is None:
+        out: dict = {}
+        for key, idx in im.members.items():
+            for f in idx.tolist():
+                out.setdefault(f, []).append(key)
+        im.owners = out
+    return im.owners

@@ -9,7 +9,7 @@ from collections import defaultdict
 import numpy as np
 
 from ..geometry import PinholeCamera, invert_T
-from .features import ImageData, _in_sorted
+from .features import ImageData, owners
 
 
 def _skew(t):
@@ -122,9 +122,7 @@ def _cross_track_pairs(images, tracks, pts, survey, opts):
     for X, obs in pts:
         ks = set()
         for i, f in obs:
-            for key, idx in images[i].members.items():
-                if _in_sorted(idx, f):
-                    ks.add(key)
+            ks.update(owners(images[i]).get(int(f), ()))
         for k in ks:
             pts_of[k].append(X)
     pairs = set()

@@ -6,7 +6,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from .features import _in_sorted
+from .features import owners
 
 
 def _point_tracks(rec, images, img_index):
@@ -15,10 +15,8 @@ def _point_tracks(rec, images, img_index):
     for pid, p in rec.points3D.items():
         tr = defaultdict(int)
         for el in p.track.elements:
-            im = images[img_index[el.image_id]]
-            for key, idx in im.members.items():
-                if _in_sorted(idx, el.point2D_idx):
-                    tr[key] += 1
+            for key in owners(images[img_index[el.image_id]]).get(el.point2D_idx, ()):
+                tr[key] += 1
         out[pid] = dict(tr)
     return out
 
@@ -32,9 +30,9 @@ def _filter_occluders(rec, images, img_index, centres, point_tracks, rel_tol=0.0
         p = rec.point3D(pid)
         for el in p.track.elements:
             li = img_index[el.image_id]
-            im = images[li]
+            holders = owners(images[li]).get(el.point2D_idx, ())
             for key in tr:
-                if key in im.members and _in_sorted(im.members[key], el.point2D_idx):
+                if key in holders:
                     by_track[key][li].append((pid, p.xyz))
     dropped = 0
     for key, pt_rows in by_track.items():
