@@ -96,4 +96,4 @@ def test_a_model_of_unknown_length_is_scored_by_its_end_face():
     m = score_inventory([short, known], cs, [])
     a1 = next(r for r in m["per_asset"] if r["id"] == "A1")
     assert a1["position_error_m"] == pytest.approx((L40 - L20) / 2, abs=0.06) and m["size_class_unknown"] == 0
-    assert "length unknown" not in format_inventory_table(m)
+    assert "unknown" not in format_inventory_table(m)

@@ -13,8 +13,8 @@ position error (m, footprint centres in the ground plane), the mean heading erro
 (degrees, modulo 180) and the size-class accuracy (localized assets whose model has the
 true size class, 20ft | 40ft | 40ft_hc, / localized assets: ``size_class_right``,
 ``size_class_accuracy``; per asset ``size_class`` and ``size_class_found``).  A model whose
-length the inventory marks ``unknown`` (a door end seen head-on, no size-type code read)
-counts in ``size_class_unknown``, not as right, and is placed by the end face it shows
+length or height the inventory marks ``unknown`` (a door end seen head-on, no size-type
+code read) counts in ``size_class_unknown``, not as right, and is placed by the end face it shows
 (``end_face``): its position error is the distance from that to the nearer of the true
 container's end faces, where its centre, which assumes the shortest length, would be off
 by the length it could not see.
@@ -95,12 +95,13 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         row = {"id": t["id"], "localized": k in primary, "model": None, "position_error_m": None,
                "heading_error_deg": None, "tag_id": t.get("tag_id"), "tag_found": None, "code": t.get("code"),
                "code_found": None, "size_class": t.get("size_class"), "size_class_found": None,
-               "length_found": None, "size_source": None}
+               "length_found": None, "height_found": None, "size_source": None}
         if k in primary:
             m = models[primary[k]]
             row["model"] = m.get("id", primary[k])
             e = float(np.linalg.norm(np.asarray(m["center"], float)[:2] - np.asarray(t["center"][:2])))
             row["length_found"] = m.get("length")
+            row["height_found"] = m.get("height")
             row["size_source"] = m.get("size_source")
             if m.get("length") == "unknown" and m.get("end_face") and t.get("size") and t.get("yaw_deg") is not None:
                 e = _end_face_error(m["end_face"], t)
@@ -122,9 +123,11 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         per_asset.append(row)
     coded = [t for t in truth_containers if t.get("code")]
     codes_read = sum(1 for r in per_asset if r["code"] and r["code_found"] == r["code"])
+    def undecided(r):
+        return "unknown" in (r.get("length_found"), r.get("height_found"))
     size_right = sum(1 for r in per_asset if r["localized"] and r["size_class"] and r["size_class_found"] == r["size_class"]
-                     and r.get("length_found") != "unknown")
-    size_unknown = sum(1 for r in per_asset if r["localized"] and r.get("length_found") == "unknown")
+                     and not undecided(r))
+    size_unknown = sum(1 for r in per_asset if r["localized"] and undecided(r))
     return {
         "assets": n, "models": len(models),
         "LA": len(primary) / n if n else 0.0, "localized": len(primary),
@@ -172,7 +175,7 @@ def format_inventory_table(m: dict, weather: str | None = None) -> str:
             ("mean position error (m)", _fmt(m["mean_position_error_m"]), None),
             ("mean heading error (deg)", _fmt(m["mean_heading_error_deg"]), None),
             ("size class right", f"{m.get('size_class_right', 0)}/{m['localized']}"
-             + (f" ({m['size_class_unknown']} length unknown)" if m.get("size_class_unknown") else ""), None)]
+             + (f" ({m['size_class_unknown']} unknown)" if m.get("size_class_unknown") else ""), None)]
     for name, ours, theirs in rows:
         lines.append(f"{name:<26}{ours:>10}{(theirs or '-'):>22}")
     return "\n".join(lines)
