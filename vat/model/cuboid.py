@@ -160,9 +160,15 @@ def hidden_by(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
     the point."""
     eyes, pts = np.asarray(eyes, float), np.asarray(pts, float)
     out = np.zeros((len(eyes), len(pts)), bool)
+    both = np.concatenate([eyes, pts])
+    span_lo, span_hi = both.min(axis=0), both.max(axis=0)  # every segment lies in this box
     for o in occluders:
         c, s = np.cos(o.yaw), np.sin(o.yaw)
         L, W, H = o.size
+        r = 0.5 * float(np.hypot(L, W))  # the occluder's footprint lies in this circle
+        near = np.clip(o.centre_xy, span_lo[:2], span_hi[:2])
+        if np.hypot(*(near - np.asarray(o.centre_xy))) > r or span_hi[2] < o.ground_z or span_lo[2] > o.ground_z + H:
+            continue  # no segment can reach it: the same answer without the slab test
 
         def local(x):
             d = x[..., :2] - np.asarray(o.centre_xy)
