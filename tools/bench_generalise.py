@@ -78,8 +78,7 @@ def yard_row(seed: int, doc: dict, metrics: dict, seconds: float) -> dict:
     per = metrics.get("per_asset") or []
     pos = [r["position_error_m"] for r in per if r.get("position_error_m") is not None]
     head = [r["heading_error_deg"] for r in per if r.get("heading_error_deg") is not None]
-    loc = [r for r in per if r.get("localized")]
-    size_right = sum(1 for r in loc if r.get("size_class") and r.get("size_class_found") == r["size_class"])
+    size_right = metrics.get("size_class_right", 0)  # evaluate's count: a length or height left unknown is not right
     layout = doc.get("_layout", {})
     return {
         "seed": seed, "image": f"{w}x{h}", "weather": doc["weather"], "assets": metrics["assets"],
@@ -87,6 +86,7 @@ def yard_row(seed: int, doc: dict, metrics: dict, seconds: float) -> dict:
         "coded": metrics["coded"], "codes_read": metrics["codes_read"], "DM": metrics["DM"],
         "count_error": metrics["count_error"], "false_containers": metrics["false_containers"],
         "position_errors_m": pos, "heading_errors_deg": head, "size_class_right": size_right,
+        "size_class_unknown": metrics.get("size_class_unknown", 0),
         "mean_position_error_m": sum(pos) / len(pos) if pos else None,
         "mean_heading_error_deg": sum(head) / len(head) if head else None,
         "size_painted": sum(1 for c in doc["containers"] if (c.get("markings") or {}).get("size_code", True)),
