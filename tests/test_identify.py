@@ -68,7 +68,7 @@ def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
     survey.frames = [Frame(k) for k in range(5)]
     monkeypatch.setattr(ident, "_crop_box", lambda box, m, w, h: box)
     monkeypatch.setattr(ident, "read_image", lambda survey, frame, cam: Image())
-    monkeypatch.setattr(ident, "load_survey", lambda ws, check_images=False: survey)
+    monkeypatch.setattr(ident, "task_survey", lambda ws: survey)
     monkeypatch.setattr(vat.codes, "read_codes", fake_read)
     readings = ident._read_track_codes(survey, "ws", areas, IdentifyConfig(), ident.Workers.here(), log=lambda *a: None)
     assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 4, "differ": 4, "one": 4}

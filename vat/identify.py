@@ -26,7 +26,7 @@ from .config import IdentifyConfig
 from .io import write_json
 from .iso6346 import SIZE_CLASSES
 from .mot import read_mot
-from .parallel import Workers, chunks, worker_cache
+from .parallel import Workers, chunks, task_survey
 from .survey import load_survey, read_image
 from .workspace import Workspace
 
@@ -76,7 +76,7 @@ def read_codes_chunk(workspace: str, images: list, margin: float) -> list:
     """One task: OCR of track boxes, image by image ``[(frame, camera, [(track, box)])]``;
     returns ``[(track, codes whose centre is in the box)]`` in the same order."""
     from .codes import read_codes
-    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    survey = task_survey(workspace)
     frames = {f.index: f for f in survey.frames}
     out = []
     for fi, cam, boxes in images:
@@ -93,7 +93,7 @@ def search_tags_chunk(workspace: str, images: list, cfg: IdentifyConfig) -> list
     ``[(frame, camera, [(track, box)])]``; returns the tag detections (dicts as in
     ``tags.json``) in image then box order, and the number of boxes searched."""
     from .tags import detect_tags, tag_pose
-    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    survey = task_survey(workspace)
     frames = {f.index: f for f in survey.frames}
     detections, n_crops = [], 0
     for fi, cam, boxes in images:

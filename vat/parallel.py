@@ -44,6 +44,13 @@ def worker_cache(key, factory):
     return _CACHE[key]
 
 
+def task_survey(workspace: str):
+    """The survey of ``workspace`` as a task sees it: loaded once per worker process (its
+    images are not checked again: the stage's own process did that)."""
+    from .survey import load_survey
+    return worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+
+
 def _single_threaded():
     """One thread per task inside a worker: the cluster has one worker per core, and a
     library that spreads each call over every core would make them fight."""
@@ -92,12 +99,8 @@ class Workers:
         """Tasks run one after another in this process (no cluster)."""
         return cls(1, log=log, inline=True)
 
-    @property
-    def local(self) -> bool:
-        return self.inline
-
     def _start(self):
-        if self.client is not None or self.local:
+        if self.client is not None or self.inline:
             return
         try:
             from dask.distributed import Client, LocalCluster
@@ -121,7 +124,7 @@ class Workers:
 
     @property
     def n(self) -> int:
-        if self.local:
+        if self.inline:
             return 1
         self._start()
         return max(1, len(self.client.scheduler_info().get("workers", {})))
@@ -138,7 +141,7 @@ class Workers:
         sizes = list(sizes) if sizes is not None else [1] * len(items)
         total = sum(sizes)
         t0 = last = time.time()
-        if self.local:
+        if self.inline:
             out = []
             kept = set(_CACHE)
             done = 0

@@ -24,7 +24,7 @@ from ..io import write_json
 from ..survey import CAMERA_NAMES, image_id, load_survey, read_image
 from ..undistort import undistorter
 from ..workspace import workspace as _workspace
-from ..parallel import Workers, chunks, task_threads, worker_cache
+from ..parallel import Workers, chunks, task_survey, task_threads, worker_cache
 from .detector import Detector, model_path
 
 IMAGES_PER_TASK = 20
@@ -49,7 +49,7 @@ def _detector(cfg: DetectConfig, threads: int) -> Detector:
 def detect_chunk(workspace: str, cfg: DetectConfig, mode: str, undistort_cfg, keys: list):
     """One task: the detector over the images ``keys`` [(frame index, camera), ...] of the
     survey; returns ([(frame, camera, [COCO rows])], model seconds)."""
-    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    survey = task_survey(workspace)
     frames = {f.index: f for f in survey.frames}
     det = _detector(cfg, task_threads())
     out, t_model = [], 0.0

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import VatError
+from ..images import read_image
 from ..survey import Survey
 
 
@@ -66,9 +66,7 @@ def image_features(path, boxes: dict, camera, opts: dict, sift=None, where: str 
     rgb (N, 3) uint8: the colour at each keypoint, for the points' colours)."""
     import cv2
     sift = sift or cv2.SIFT_create(nfeatures=int(opts["max_features"]))
-    colour = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if colour is None:
-        raise VatError(path, f"cannot be read as an image ({where})")
+    colour = read_image(path, cv2.IMREAD_COLOR, where=where)
     gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
     H, W = gray.shape
     big = {key: _enlarge(b, opts["box_margin"], W, H) for key, b in boxes.items()}
@@ -125,9 +123,8 @@ def features_chunk(workspace: str, items: list, opts: dict, desc_dir: str) -> li
     (xy, members, rays, rgb, descriptor file)."""
     import cv2
 
-    from ..parallel import worker_cache
-    from ..survey import load_survey
-    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    from ..parallel import task_survey
+    survey = task_survey(workspace)
     sift = cv2.SIFT_create(nfeatures=int(opts["max_features"]))
     out = []
     for path, cam, boxes, fi, image_id in items:
@@ -149,8 +146,8 @@ IMAGES_PER_TASK = 8
 """Images per features task (about 0.1 s an image)."""
 
 
-def extract_features(images: list[ImageData], survey: Survey, opts: dict, log=print, workers=None,
-                     workspace=None, desc_dir=None) -> None:
+def extract_features(images: list[ImageData], survey: Survey, opts: dict, workspace, desc_dir, log=print,
+                     workers=None) -> None:
     """SIFT on the crops of the enlarged track boxes of every image (RootSIFT descriptors),
     in chunks of images on ``workers`` (:mod:`vat.parallel`; default here, in order).
     Sets each image's keypoints, rays, members and colours; its descriptors are written to
@@ -158,7 +155,7 @@ def extract_features(images: list[ImageData], survey: Survey, opts: dict, log=pr
     from ..parallel import Workers, chunks
     workers = workers or Workers.here(log)
     n_with = [im for im in images if im.boxes]
-    ws = str(workspace if workspace is not None else survey.root.parent)
+    ws = str(workspace)
     parts = chunks(n_with, max(1, -(-len(n_with) // IMAGES_PER_TASK)))
     tasks = [(ws, [(str(im.path), im.cam, im.boxes, im.frame_index, im.image_id) for im in part], opts, str(desc_dir))
              for part in parts]

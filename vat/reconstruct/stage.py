@@ -16,7 +16,7 @@ from ..config import ReconstructConfig
 from ..geometry import camera_model_name, invert_T
 from ..errors import VatError
 from ..io import atomic_dir, write_cloud_ply, write_json
-from ..parallel import Workers, chunks
+from ..parallel import Workers, chunks, task_survey
 from ..survey import Survey, load_survey
 from .bundle import bundle_adjust, resolve_ba_refine
 from .features import ImageData, extract_features, load_descriptors
@@ -84,7 +84,7 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     t0 = time.perf_counter()
     desc_dir = Path(tempfile.mkdtemp(prefix=".descriptors.", suffix=".tmp", dir=ws))  # a killed run's is cleaned
     try:
-        extract_features(images, survey, opts, log, workers, ws, desc_dir)
+        extract_features(images, survey, opts, ws, desc_dir, log, workers)
         timings["features"] = time.perf_counter() - t0
         n_feat = sum(len(im.xy) for im in images)
         log(f"reconstruct: {n_feat} features in {timings['features']:.1f} s")
@@ -183,8 +183,7 @@ def match_chunk(workspace: str, pairs: list, views: dict, cfg, opts: dict) -> li
     """One task: :func:`match_pair` for ``pairs`` [(image a, image b, track a, track b)];
     ``views`` holds those images without descriptors, read here from their files; returns
     the (M, 2) match arrays in order."""
-    from ..parallel import worker_cache
-    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    survey = task_survey(workspace)
     loaded = {}  # this task's own copies: the views it was given stay as they came (no descriptors)
     for li, v in views.items():
         w = copy.copy(v)
@@ -212,7 +211,7 @@ def _views_for(images, pairs) -> dict:
     return out
 
 
-def _run_matching(pairs, matches, label, images, survey, cfg, opts, workers, workspace, log=print) -> int:
+def _run_matching(pairs, matches, label, images, cfg, opts, workers, workspace, log=print) -> int:
     """Matches the track views of every pair ``(image a, image b, track a, track b)`` into
     ``matches`` ({(a, b) with a < b: (M, 2) feature indices}), in chunks of pairs on
     ``workers``; returns the matches added."""
@@ -244,7 +243,7 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
     t0 = time.perf_counter()
     matches: dict[tuple[int, int], np.ndarray] = {}
     pairs = intra_track_pairs(images, tracks, cfg, opts)
-    n_m = _run_matching(pairs, matches, "matching within tracks", images, survey, cfg, opts, workers, workspace, log)
+    n_m = _run_matching(pairs, matches, "matching within tracks", images, cfg, opts, workers, workspace, log)
     timings["matching"] = time.perf_counter() - t0
     log(f"reconstruct: {len(pairs)} pairs within {len(tracks)} tracks, {n_m} verified matches")
 
@@ -256,7 +255,7 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
     # 2b. cross-camera (and cross-track) pairs
     t0 = time.perf_counter()
     cross = _cross_track_pairs(images, tracks, pts, survey, opts)
-    n_c = _run_matching(cross, matches, "matching across tracks", images, survey, cfg, opts, workers, workspace, log)
+    n_c = _run_matching(cross, matches, "matching across tracks", images, cfg, opts, workers, workspace, log)
     timings["matching"] += time.perf_counter() - t0
     log(f"reconstruct: {len(cross)} cross-track pairs, {n_c} verified matches")
 

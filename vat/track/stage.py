@@ -116,9 +116,8 @@ def track_camera(workspace: str, cam: str, dets: dict, cfg: TrackConfig, time_sc
     """One task: one camera's tracks, IDs from 1; returns (MOT rows, IDs handed out, seconds)."""
     import time
 
-    from ..parallel import worker_cache
-    from ..survey import load_survey
-    survey = worker_cache(("survey", workspace), lambda: load_survey(workspace, check_images=False))
+    from ..parallel import task_survey
+    survey = task_survey(workspace)
     t = time.perf_counter()
     ids = IdAllocator()
     rows = _track_camera(survey, cam, dets, cfg, ids, time_scaled, ego_depth)
