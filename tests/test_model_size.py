@@ -53,6 +53,51 @@ def test_hidden_by_a_box_between_camera_and_point():
     assert hidden_by(eyes, pts, occ)[0].tolist() == [True, False, False, False, True]
 
 
+def _inside(box: Occluder, xyz: np.ndarray) -> np.ndarray:
+    c, s = np.cos(box.yaw), np.sin(box.yaw)
+    d = xyz[..., :2] - np.asarray(box.centre_xy)
+    u, v = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+    z = xyz[..., 2] - box.ground_z
+    L, W, H = box.size
+    return (np.abs(u) < L / 2) & (np.abs(v) < W / 2) & (z > 0) & (z < H)
+
+
+def test_hidden_by_agrees_with_walking_each_segment():
+    # turned boxes, eyes and points around and inside them, segments parallel to a face
+    rng = np.random.default_rng(7)
+    occ = [Occluder(tuple(rng.uniform(-6, 6, 2)), float(rng.uniform(-np.pi, np.pi)), (6.06, 2.44, 2.59), 0.0)
+           for _ in range(4)]
+    eyes = np.c_[rng.uniform(-10, 10, (12, 2)), rng.uniform(0.3, 1.5, 12)]
+    pts = np.c_[rng.uniform(-10, 10, (60, 2)), rng.uniform(0.0, 3.5, 60)]
+    pts[:6, 2] = eyes[0, 2]  # level with the first eye: parallel to the roof and floor
+    got = hidden_by(eyes, pts, occ)
+    t = np.linspace(0.0, 1.0, 4001)[1:-1]  # the open segment, every 0.25 mm or finer
+    seg = eyes[:, None, None, :] + t[None, None, :, None] * (pts[None, :, None, :] - eyes[:, None, None, :])
+    walked = np.zeros_like(got)
+    for o in occ:
+        walked |= _inside(o, seg).any(axis=2)
+    # a segment that only grazes a corner within the walk's step may differ
+    assert (got != walked).sum() <= 2 and got.sum() > 20
+
+
+def test_a_point_on_a_wall_facing_away_from_every_camera():
+    from vat.model.cuboid import _seen_through
+    rng = np.random.default_rng(3)
+    xyz = np.c_[rng.uniform(-5, 5, (200, 2)), rng.uniform(0, 3, 200)]
+    eyes = rng.uniform(-8, 8, (9, 2))
+    centre, yaw, size = np.array([0.5, -0.3]), 0.4, (6.06, 2.44, 2.59)
+    got = _seen_through(xyz, eyes, centre, yaw, size)
+    # by hand: the outward normal of the nearest wall points away from each camera
+    c, s = np.cos(yaw), np.sin(yaw)
+    axes = np.array([[c, s], [-s, c]])
+    local, eye_local = (xyz[:, :2] - centre) @ axes.T, (eyes - centre) @ axes.T
+    for p, g in zip(local, got):
+        end = abs(p[0]) - size[0] / 2 > abs(p[1]) - size[1] / 2
+        n = np.array([np.sign(p[0]), 0.0]) if end else np.array([0.0, np.sign(p[1])])
+        assert g == all(n @ (e - p) < 0 for e in eye_local)
+    assert 0 < got.sum() < len(got)
+
+
 def _visible_box(ob, corners, neighbours):
     """The track box a detector would draw: the bounding box of the container's image, the
     parts hidden behind its neighbours left out (edges sampled every 0.1 m)."""

@@ -210,7 +210,7 @@ class FisheyeCamera:
         with np.errstate(invalid="ignore", divide="ignore"):
             scale = np.where(rxy > 1e-12, theta_d / rxy, 1.0 / np.maximum(P[:, 2], 1e-12))
         uv = np.stack([self.fx * P[:, 0] * scale + self.cx, self.fy * P[:, 1] * scale + self.cy], axis=1)
-        valid = (np.linalg.norm(P, axis=1) > 1e-12) & (theta < self.max_theta())
+        valid = (np.hypot(rxy, P[:, 2]) > 1e-12) & (theta < self.max_theta())
         return uv, valid
 
     def unproject(self, uv) -> np.ndarray:

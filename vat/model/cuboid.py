@@ -96,9 +96,11 @@ def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     e = np.atleast_2d(np.asarray(eye_xy, float)) - centre_xy
     eu, ev = c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1]
     on_u = (np.abs(u) - L / 2) > (np.abs(v) - W / 2)  # nearest wall: an end (+-u) or a side (+-v)
-    nu, nv = np.where(on_u, np.sign(u), 0.0), np.where(on_u, 0.0, np.sign(v))
-    to_eye = nu[:, None] * (eu[None] - u[:, None]) + nv[:, None] * (ev[None] - v[:, None])
-    return np.all(to_eye < 0, axis=1)
+    # the wall at +u faces away from every camera when all of them stand at smaller u than
+    # the point (and so on for -u, +-v)
+    away_u = ((u > 0) & (u > eu.max())) | ((u < 0) & (u < eu.min()))
+    away_v = ((v > 0) & (v > ev.max())) | ((v < 0) & (v < ev.min()))
+    return np.where(on_u, away_u, away_v)
 
 
 _EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
@@ -169,19 +171,30 @@ def hidden_by(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
         near = np.clip(o.centre_xy, span_lo[:2], span_hi[:2])
         if np.hypot(*(near - np.asarray(o.centre_xy))) > r or span_hi[2] < o.ground_z or span_lo[2] > o.ground_z + H:
             continue  # no segment can reach it: the same answer without the slab test
-
-        def local(x):
-            d = x[..., :2] - np.asarray(o.centre_xy)
-            return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], x[..., 2] - o.ground_z], -1)
-        e, p = local(eyes)[:, None, :], local(pts)[None, :, :]
-        d = p - e
-        lo, hi = np.array([-L / 2, -W / 2, 0.0]), np.array([L / 2, W / 2, H])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (lo - e) / d, (hi - e) / d
-        t1 = np.where(d == 0, np.where((e >= lo) & (e <= hi), -np.inf, np.inf), t1)
-        t2 = np.where(d == 0, np.where((e >= lo) & (e <= hi), np.inf, -np.inf), t2)
-        t_in = np.minimum(t1, t2).max(axis=-1)
-        t_out = np.maximum(t1, t2).min(axis=-1)
+        cx, cy = o.centre_xy
+        # one slab (axis of the box's own frame) at a time, each a (K, N) array: the
+        # segment is inside the box for t in [max of the entries, min of the exits]
+        t_in = t_out = None
+        for e_ax, p_ax, lo, hi in (
+                (c * (eyes[:, 0] - cx) + s * (eyes[:, 1] - cy), c * (pts[:, 0] - cx) + s * (pts[:, 1] - cy), -L / 2, L / 2),
+                (-s * (eyes[:, 0] - cx) + c * (eyes[:, 1] - cy), -s * (pts[:, 0] - cx) + c * (pts[:, 1] - cy), -W / 2, W / 2),
+                (eyes[:, 2] - o.ground_z, pts[:, 2] - o.ground_z, 0.0, H)):
+            e = e_ax[:, None]
+            d = p_ax[None, :] - e
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv = 1.0 / d
+            t1, t2 = (lo - e) * inv, (hi - e) * inv
+            zero = d == 0  # parallel to the slab: inside it for every t, or never
+            if zero.any():
+                inside = np.broadcast_to((e >= lo) & (e <= hi), d.shape)
+                t1 = np.where(zero, np.where(inside, -np.inf, np.inf), t1)
+                t2 = np.where(zero, np.where(inside, np.inf, -np.inf), t2)
+            a_in, a_out = np.minimum(t1, t2), np.maximum(t1, t2)
+            if t_in is None:
+                t_in, t_out = a_in, a_out
+            else:
+                np.maximum(t_in, a_in, out=t_in)
+                np.minimum(t_out, a_out, out=t_out)
         out |= (t_out >= np.maximum(t_in, 0.0)) & (t_in < 1.0 - 1e-6)
     return out
 
@@ -228,19 +241,20 @@ class _BoxViews:
         total = 0.0
         for cam, R, t, boxes, eyes in self.groups:
             k = len(boxes)
-            P = np.einsum("kij,nj->kni", R, pts) + t[:, None, :]
+            P = np.matmul(pts, R.transpose(0, 2, 1)) + t[:, None, :]
             uv, valid = cam.project(P.reshape(-1, 3))
-            uv, valid = uv.reshape(k, -1, 2), valid.reshape(k, -1).all(axis=1)
-            uv = np.where(np.isfinite(uv), uv, 0.0)
+            valid = valid.reshape(k, -1).all(axis=1)
+            # (2, k, n): u and v each contiguous along the samples, which are reduced
+            uv = np.where(np.isfinite(uv), uv, 0.0).T.reshape(2, k, -1)
             size = np.array([cam.width, cam.height], float)
             if occluders:
                 seen = ~hidden_by(eyes, pts, occluders)  # (k, n)
                 valid &= seen.any(axis=1)
-                big = np.where(seen[..., None], uv, np.inf).min(axis=1), np.where(seen[..., None], uv, -np.inf).max(axis=1)
+                big = np.where(seen, uv, np.inf).min(axis=2).T, np.where(seen, uv, -np.inf).max(axis=2).T
                 lo_raw = np.where(np.isfinite(big[0]), big[0], 0.0)
                 hi_raw = np.where(np.isfinite(big[1]), big[1], 0.0)
             else:
-                lo_raw, hi_raw = uv.min(axis=1), uv.max(axis=1)
+                lo_raw, hi_raw = uv.min(axis=2).T, uv.max(axis=2).T
             lo, hi = np.clip(lo_raw, 0, size), np.clip(hi_raw, 0, size)
             ok = valid & ((hi - lo) >= 1).all(axis=1)
             ix = np.maximum(0.0, np.minimum(hi[:, 0], boxes[:, 2]) - np.maximum(lo[:, 0], boxes[:, 0]))
