@@ -212,7 +212,7 @@ def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
     share = np.r_[np.full(200, 0.95), np.full(40, 0.6)]
     monkeypatch.setattr(M, "_inside_box_masks", lambda xyz, obs, shares: [share[:len(xyz)] >= s for s in shares])
     t = TrackCloud("c1:1", np.concatenate([dense, strip]), np.arange(240), [])
-    own, _ = M._own_points(t, 0.0, 20)
+    own, _, _ = M._own_points(t, 0.0, 20)
     assert len(own) <= 200 and (own[:, 0] < 2.5).all()  # the strip is gone
     t_sparse = TrackCloud("c1:2", np.concatenate([dense[:15], strip[:10]]), np.arange(25), [])
     share = np.r_[np.full(15, 0.95), np.full(10, 0.6)]
@@ -222,14 +222,29 @@ def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
 def test_a_model_nothing_places_or_names_is_dropped(monkeypatch):
     """A model whose cost stays flat over more than half a container's width, with no tag
     and no firm code, is clutter (a pallet stack beside a container): it is dropped; the
-    same model with a tag is kept, since that container exists wherever it stands."""
+    same model with a tag is kept, since that container exists wherever it stands; so is
+    one whose class is undecided where another class as good is placed."""
+    import vat.model.merge as G  # which refits an unplaced model in every class
     import vat.model.stage as M  # build_models calls fit_cuboid from there
     from vat.model import Cuboid
     rng = np.random.default_rng(4)
-    size = SIZE_CLASSES["20ft"]
-    for unc, tag, kept in ((2.0, None, 0), (2.0, 7, 1), (0.2, None, 1)):
-        fit = Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, "20ft", size, 0.0, 1.0, 0.02, unc, 60)
-        monkeypatch.setattr(M, "fit_cuboid", lambda *a, **k: fit)
+
+    def cuboid(cls, unc):
+        return Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, cls, SIZE_CLASSES[cls], 0.0, 1.0, 0.02, unc, 60)
+    # (the fit, every class's refit with its cost, the tag, models kept)
+    for fit, classes, tag, kept in ((cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, None, 0),
+                                    (cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, 7, 1),
+                                    (cuboid("20ft", 0.2), {"20ft": (cuboid("20ft", 0.2), 1.0)}, None, 1),
+                                    # a 40 ft box slides along the one face seen; a 20 ft box as good stands still
+                                    (cuboid("40ft", 3.0), {"40ft": (cuboid("40ft", 3.0), 1.0),
+                                                           "20ft": (cuboid("20ft", 0.2), 1.03)}, None, 1),
+                                    # ... but not when it explains the evidence worse
+                                    (cuboid("40ft", 3.0), {"40ft": (cuboid("40ft", 3.0), 1.0),
+                                                           "20ft": (cuboid("20ft", 0.2), 1.2)}, None, 0)):
+        refit = Cuboid(**{**fit.__dict__, "alternatives": {k: f for k, (f, _) in classes.items()},
+                          "class_costs": {k: c for k, (_, c) in classes.items()}})
+        monkeypatch.setattr(M, "fit_cuboid", lambda *a, fit=fit, refit=refit, **k: refit if k.get("per_class") else fit)
+        monkeypatch.setattr(G, "fit_cuboid", lambda *a, refit=refit, **k: refit)
         t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.5], [8, 3.85, 2.5], (400, 3)), np.arange(400), [], tag_id=tag)
         assert len(build_models([t], 0.0, ModelConfig())) == kept
 
@@ -377,3 +392,23 @@ def test_the_model_reaches_bound_the_largest_container():
     assert OVERLAP_REACH_M > 2 * half_diagonal
     assert GROUP_REACH_M > OVERLAP_REACH_M and AVOID_REACH_M > OVERLAP_REACH_M + half_diagonal
     assert REFIT_REACH_M >= 2 * OVERLAP_REACH_M
+
+
+def test_a_far_face_with_sparse_points_is_still_a_container():
+    """A container far from the lane in a low-resolution camera: a few dozen points on its
+    walls, farther apart than DBSCAN's 0.6 m, which would take them all for noise.  Its
+    neighbourhood then follows the cloud's own spacing (``sparse_eps``) and, seen by two
+    cameras, the container is modelled where it stands; one camera's sparse track alone
+    is not evidence enough (a few stray points a wide neighbourhood joins)."""
+    from vat.model.points import sparse_eps, split_objects
+    rng = np.random.default_rng(11)
+    centre = (12.0, -9.0)
+    tracks = [track(rng, "c3:1", centre, 0.0, "20ft", "c3", n=15, noise=0.05, outliers=0.0),  # 45 points
+              track(rng, "c2:2", centre, 0.0, "20ft", "c2", n=15, noise=0.05, outliers=0.0)]  # 30
+    for t in tracks:
+        assert not split_objects(t.xyz) or len(split_objects(t.xyz)[0]) < 20  # all noise at 0.6 m
+        assert 0.6 < sparse_eps(t.xyz) <= 2.438
+    models = build_models(tracks, 0.0, ModelConfig())
+    assert len(models) == 1 and models[0]["tracks"] == ["c2:2", "c3:1"]
+    assert np.linalg.norm(np.array(models[0]["center"][:2]) - centre) < 0.3
+    assert build_models(tracks[:1], 0.0, ModelConfig()) == []

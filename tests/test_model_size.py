@@ -275,3 +275,18 @@ def test_a_second_row_container_behind_a_longer_one_has_an_unknown_length():
     m = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][1])[1]
     assert m["length"] == "20ft" and m["size_source"] == "code"
     assert np.hypot(m["center"][0] - far[0], m["center"][1] - far[1]) < 0.2
+
+
+def test_a_point_just_inside_a_seen_side_near_its_end_is_off_by_its_distance_to_the_side():
+    from vat.model.cuboid import _seen_through, _to_seen_wall
+    size = SIZE_CLASSES["20ft"]  # L 6.06, W 2.44: the +v side faces the lane at v = 8
+    eyes = np.c_[np.linspace(-2.5, 2.5, 6), np.full(6, 8.0)]
+    # on the seen side; 0.15 m inside it, 0.05 m from the +u end; beyond the far (-v) side
+    xyz = np.array([[0.0, 1.22, 1.0], [2.98, 1.07, 1.0], [0.0, -1.5, 1.0]])
+    away = _seen_through(xyz, eyes, np.zeros(2), 0.0, size)
+    assert away.tolist() == [False, True, True]  # the second is nearest to the +u end
+    d = _to_seen_wall(xyz, eyes, np.zeros(2), 0.0, size)
+    assert d[1] == pytest.approx(1.219 - 1.07, abs=1e-3)  # not a point hidden behind the box
+    assert d[2] == pytest.approx(1.5 + 1.219, abs=1e-3)
+    # no camera beyond any wall: nothing the point could move to
+    assert np.isinf(_to_seen_wall(xyz, np.zeros((1, 2)), np.zeros(2), 0.0, size)).all()

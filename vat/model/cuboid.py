@@ -103,6 +103,28 @@ def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     return np.where(on_u, away_u, away_v)
 
 
+def _to_seen_wall(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
+    """Distance (m, in plan) of each point to the nearest wall of the box that faces a
+    camera (``eye_xy``: a camera beyond the wall's plane), inf where none does: how far a
+    point ``_seen_through`` would have to move to lie where a camera could have seen it.
+    A point a little inside a seen long side near its end is nearest to the end wall, which
+    faces away: it is off the seen surface by its small distance to the side, no more."""
+    L, W, _ = size
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = xyz[:, :2] - centre_xy
+    u = c * d[:, 0] + s * d[:, 1]
+    v = -s * d[:, 0] + c * d[:, 1]
+    e = np.atleast_2d(np.asarray(eye_xy, float)) - centre_xy
+    eu, ev = c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1]
+    out = np.full(len(u), np.inf)
+    over_v, over_u = np.maximum(np.abs(v) - W / 2, 0), np.maximum(np.abs(u) - L / 2, 0)
+    for seen, dist in ((eu.max() > L / 2, np.hypot(u - L / 2, over_v)), (eu.min() < -L / 2, np.hypot(u + L / 2, over_v)),
+                       (ev.max() > W / 2, np.hypot(v - W / 2, over_u)), (ev.min() < -W / 2, np.hypot(v + W / 2, over_u))):
+        if seen:
+            out = np.minimum(out, dist)
+    return out
+
+
 _EDGES = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -345,7 +367,9 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     def point_cost(centre, yaw, size):
         d = np.minimum(_surface_distance(xyz, centre, yaw, *size, ground_z), 0.5)
         if eye is not None:
-            d = np.where(_seen_through(xyz, eye, centre, yaw, size), 0.5, d)
+            away = _seen_through(xyz, eye, centre, yaw, size)
+            if away.any():  # off the seen surface: by the distance to a seen wall, at most 0.5
+                d = np.where(away, np.maximum(d, np.minimum(_to_seen_wall(xyz, eye, centre, yaw, size), 0.5)), d)
         return float(np.mean(d)) / 0.1
 
     mid = xyz[:, :2].mean(axis=0)

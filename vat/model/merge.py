@@ -9,7 +9,7 @@ import numpy as np
 from ..geometry import convex_overlap_area
 from ..unionfind import UnionFind
 from .clouds import TrackCloud
-from .cuboid import AVOID_WEIGHT, GROUP_REACH_M, REFIT_REACH_M, Cuboid, interpenetration
+from .cuboid import AVOID_WEIGHT, FLAT_SHARE, GROUP_REACH_M, REFIT_REACH_M, Cuboid, fit_cuboid, interpenetration
 
 MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's whole scale found no other place
 # A container's walls rise to its roof, 2.59 m, and a camera on the ground sees their top
@@ -130,9 +130,29 @@ def _drop_non_containers(fitted, tracks, ground_z):
 
     def identity(g):
         return {(k, v) for k, v in zip(("tag", "code"), _group_identity(tracks, g)) if v is not None}
+    fitted = [_placed_class(f, tracks, ground_z) for f in fitted]
     placed = [fit.reported_uncertainty_m <= fit.size[1] / 2 for _, fit, _ in fitted]
     known = set().union(*(identity(g) for (g, _, _), p in zip(fitted, placed) if p))
     return [f for f, p in zip(fitted, placed) if p or identity(f[0]) - known]
+
+
+def _placed_class(f, tracks, ground_z):
+    """``f`` (group, fit, points), its fit replaced by another size class's where the fit
+    is unplaced (its cost flat along more than half a container's width: one face of a
+    longer box slides along it) and a class that explains the evidence as well (its cost
+    within ``FLAT_SHARE`` of the best, see ``vat.model.size``) is placed: one face seen of
+    a container whose length nothing decided fixes where the shorter box stands."""
+    g, fit, pts = f
+    if fit.reported_uncertainty_m <= fit.size[1] / 2:
+        return f
+    res = fit_cuboid(pts, [o for i in g for o in tracks[i].observations], ground_z, per_class=True,
+                     size_class=_size_hint([tracks[i] for i in g]))
+    if res is None or not res.alternatives:
+        return f
+    best = min(res.class_costs.values())
+    placed = [(res.class_costs[k], a) for k, a in res.alternatives.items()
+              if res.class_costs[k] <= best * (1 + FLAT_SHARE) + 1e-9 and a.reported_uncertainty_m <= a.size[1] / 2]
+    return (g, min(placed, key=lambda t: t[0])[1], pts) if placed else f
 
 
 def _size_hint(tracks) -> str | None:

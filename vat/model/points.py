@@ -46,18 +46,40 @@ def _inside_box_masks(xyz: np.ndarray, observations: list, shares, max_obs: int 
     return [(seen == 0) | (inside >= share * seen) for share in shares]
 
 
-def _own_points(t: "TrackCloud", ground_z: float, min_points: int) -> tuple[np.ndarray, list[np.ndarray]]:
-    """The track's cleaned points that lie inside its own boxes in four of five frames, and
-    their DBSCAN clusters (``split_objects``, largest first); a track whose object (the
-    largest cluster) falls short of ``min_points`` at that bar (a far container's sparse
-    face) keeps those inside in half of them."""
+def _own_points(t: "TrackCloud", ground_z: float, min_points: int) -> tuple[np.ndarray, list[np.ndarray], bool]:
+    """The track's cleaned points that lie inside its own boxes in four of five frames,
+    their DBSCAN clusters (``split_objects``, largest first), and whether the clusters
+    needed the sparse neighbourhood (``sparse_eps``).  A track whose object (the largest
+    cluster) falls short of ``min_points`` at that bar (a far container's sparse face)
+    keeps those inside in half of them; if its object still falls short, it is clustered
+    at the cloud's own spacing."""
     strict_mask, half_mask = _inside_box_masks(t.xyz, t.observations, (0.8, 0.5))
     strict = clean_points(t.xyz[strict_mask], ground_z)
     parts = split_objects(strict)
     if parts and len(parts[0]) >= min_points:
-        return strict, parts
+        return strict, parts, False
     half = clean_points(t.xyz[half_mask], ground_z)
-    return half, split_objects(half)
+    parts = split_objects(half)
+    if (not parts or len(parts[0]) < min_points) and len(half) >= min_points:
+        return half, split_objects(half, eps=sparse_eps(half)), True
+    return half, parts, False
+
+
+# DBSCAN's neighbourhood never reaches across more than a container's width (ISO 668: 2.438 m)
+MAX_EPS_M = 2.438
+
+
+def sparse_eps(xyz: np.ndarray, min_points: int = 8, eps: float = 0.6) -> float:
+    """DBSCAN's neighbourhood for a sparse cloud: the median distance of a point to its
+    ``min_points``-th nearest neighbour (the k-distance of Ester et al., 1996, with k =
+    DBSCAN's ``min_points``), at least ``eps`` and at most ``MAX_EPS_M``.  A far face seen
+    in a low-resolution camera holds a few points per square metre, farther apart than the
+    0.6 m that separates objects in a dense cloud, and would be all noise."""
+    from scipy.spatial import cKDTree
+    if len(xyz) <= min_points:
+        return eps
+    d, _ = cKDTree(xyz).query(xyz, k=min_points + 1)  # the point itself first
+    return float(np.clip(np.median(d[:, -1]), eps, MAX_EPS_M))
 
 
 def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> list[np.ndarray]:

@@ -73,10 +73,10 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
     own = [_own_points(t, ground_z, cfg.cuboid_min_points) for t in tracks]
-    cleaned = [xyz for xyz, _ in own]
+    cleaned = [xyz for xyz, _, _ in own]
     if cfg.kind == "sphere":
         clouds = []
-        for x, parts in own:
+        for x, parts, _ in own:
             clouds.append(parts[0] if parts else x[:0])
         out = []
         for s, idx in merge_spheres(clouds, cfg):
@@ -86,12 +86,18 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     if cfg.kind != "cuboid":
         raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
     fits, mains = [], []
-    for t, (xyz, parts) in zip(tracks, own):
+    for t, (xyz, parts, _) in zip(tracks, own):
         mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
         fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
     apart = seen_apart(tracks)
     groups = group_tracks(tracks, fits, cleaned, apart=apart)
+    # An object found only at a sparse cloud's own spacing (``sparse_eps``) is weak
+    # evidence: a far face, or a few stray points that a wider neighbourhood joins.  It is
+    # a container only where a second camera saw it too.
+    dense = [bool(parts) and not sparse for _, parts, sparse in own]
+    groups = [g for g in groups if any(dense[i] for i in g)
+              or len({tracks[i].name.split(":")[0] for i in g if own[i][1]}) >= 2]
 
     def fit_group(g, avoid=None):
         # the tracks' objects together; not split again, since a container's face seen
