@@ -148,3 +148,29 @@ def test_one_worker_and_two_workers_make_the_same_survey(tiny_workspace, tmp_pat
     assert np.array_equal(ca["rgb"], cb["rgb"])
     assert np.abs(ca["xyz"] - cb["xyz"]).max() < 1e-6
     assert json.loads((a / "inventory.json").read_text())["containers"]
+
+
+def _lookup(table, k):
+    return table[k], os.getpid()
+
+
+def test_a_shared_object_reaches_every_task_once_sent(two_workers):
+    table = {k: k * 10 for k in range(50)}
+    shared = two_workers.share(table)
+    out = two_workers.map(_lookup, [(shared, k) for k in range(12)], log=lambda *a: None)
+    assert [v for v, _ in out] == [k * 10 for k in range(12)]
+    assert os.getpid() not in {pid for _, pid in out}  # run in the workers, not here
+    here = Workers.here(log=lambda *a: None)
+    assert here.share(table) is table
+    assert here.map(_lookup, [(table, 3)], log=lambda *a: None)[0][0] == 30
+
+
+def test_simulate_renders_the_same_survey_on_two_workers_as_on_one(tmp_path):
+    from vat.simulate import simulate
+    from vat.config import scene_path
+    for n in (1, 2):
+        simulate(scene_path("tiny"), tmp_path / f"w{n}", workers=n, log=lambda *a: None)
+    files = sorted(p.relative_to(tmp_path / "w1") for p in (tmp_path / "w1").rglob("*") if p.is_file())
+    assert len(files) > 30
+    for f in files:
+        assert (tmp_path / "w1" / f).read_bytes() == (tmp_path / "w2" / f).read_bytes(), f

@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -336,12 +335,15 @@ def cmd_render(a):
     out.mkdir(parents=True, exist_ok=True)
     tasks = [(i, a.cache, a.views, a.scale, a.layout) for i in range(a.first, a.first + a.scenes)]
     t0 = time.time()
-    done = 0
-    ctx = mp.get_context("fork")
-    with ctx.Pool(a.workers) as pool:
-        for i, (idx, n) in enumerate(pool.imap_unordered(_render_scene, tasks, chunksize=1)):
-            done += n
-            print(f"render: scene {idx} done ({i + 1}/{len(tasks)}), {done} views, {time.time() - t0:.0f} s", flush=True)
+    # one scene per Dask task (vat.parallel: a local cluster of a.workers processes)
+    from vat.parallel import Workers
+    pool = Workers(a.workers, log=lambda m: print(m, flush=True)) if a.workers > 1 else \
+        Workers.here(log=lambda m: print(m, flush=True))
+    try:
+        done = sum(n for _, n in pool.map(_render_scene, [(t,) for t in tasks], label="render", unit="scenes"))
+    finally:
+        pool.close()
+    print(f"render: {len(tasks)} scenes, {done} views in {time.time() - t0:.0f} s", flush=True)
 
 
 # ----------------------------------------------------------------------------- model

@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--random", type=int, metavar="SEED", default=None,
                    help="render a randomised yard drawn from SEED instead of a scene file")
     s.add_argument("--overwrite", action="store_true", help="replace an existing survey")
-    s.add_argument("--workers", type=int, default=None, help="render processes (default: all cores)")
+    s.add_argument("--workers", type=int, default=None, help="Dask worker processes that render (default: one per core, at most 4; 1: render here)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("check", parents=[common], help="validate a workspace's survey (rig, frames, images)",

@@ -129,6 +129,15 @@ class Workers:
         self._start()
         return max(1, len(self.client.scheduler_info().get("workers", {})))
 
+    def share(self, obj):
+        """``obj`` as an argument for the tasks that follow: sent once to every worker
+        (Dask's ``scatter``, broadcast) instead of with each task; itself where the tasks
+        run here."""
+        if self.inline:
+            return obj
+        self._start()
+        return self.client.scatter(obj, broadcast=True, hash=False)
+
     def map(self, fn, items: list, label: str = "tasks", log=None, every: float = 10.0,
             sizes: list | None = None, unit: str = "tasks", final: bool = True) -> list:
         """``fn(*item)`` for every item (a tuple of arguments), results in the items' order.

@@ -14,20 +14,18 @@ Writes ``WORKSPACE/survey/`` (the same format a real Spot survey is written in, 
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
 from ..errors import VatError
 from ..geometry import box_corners, footprint, invert_T, make_T, quat_t_from_T, rot_z
 from ..io import write_json
+from ..parallel import Workers, chunks, default_workers
 from ..survey import CAMERA_NAMES, Frame, image_id, write_frames, write_rig
 from .render import Box, Tag, World, lighting_for, render
 from .route import capture_times, noisy_poses, noisy_rig, plan_trajectory, spot_cam_rig
@@ -94,22 +92,26 @@ def build_world(scene: Scene) -> World:
                  len(scene.containers))
 
 
-# Worker state, inherited by forked workers (the world's textures are built once).
-_STATE: dict = {}
-
-
-def _render_task(task):
-    fi, cam = task
-    st = _STATE
-    rc = st["rig"][cam]
-    T_vision_camera = st["poses"][fi] @ rc.T_body_camera
-    rng = np.random.default_rng([st["seed"], fi, CAMERA_NAMES.index(cam)])
-    img, owner, stats = render(st["world"], rc.camera, st["rays"][cam], T_vision_camera, rng)
-    trunc = _truncation(st["world"], rc.camera, st["rays_ext"][cam], T_vision_camera)
-    out = st["tmp"] / "survey" / st["image_rel"][(fi, cam)]
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
-    out.write_bytes(buf.tobytes())
-    return fi, cam, stats, trunc
+def _render_chunk(world, rig, seed, tmp, tasks):
+    """Render and write one chunk of images (a Dask task): ``tasks`` are (frame index,
+    camera, T_yard_body, image path under ``tmp/survey``); returns (frame index, camera,
+    owner pixel stats, visible fractions) per image.  Each image's noise comes from its own
+    seed, so the images are the same whichever worker renders them, in whatever order."""
+    from ..parallel import worker_cache
+    out = []
+    for fi, cam, T_yard_body, rel in tasks:
+        rc = rig[cam]
+        key = (cam, repr(rc.camera))
+        rays = worker_cache(("simulate-rays",) + key, rc.camera.pixel_rays)
+        rays_ext = worker_cache(("simulate-rays-ext",) + key, lambda: _extended_rays(rc.camera))
+        T_vision_camera = T_yard_body @ rc.T_body_camera
+        rng = np.random.default_rng([seed, fi, CAMERA_NAMES.index(cam)])
+        img, owner, stats = render(world, rc.camera, rays, T_vision_camera, rng)
+        trunc = _truncation(world, rc.camera, rays_ext, T_vision_camera)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 92])
+        (Path(tmp) / "survey" / rel).write_bytes(buf.tobytes())
+        out.append((fi, cam, stats, trunc))
+    return out
 
 
 def _extended_rays(camera):
@@ -188,32 +190,20 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
         f"{len(frames)} frames over {traj.duration:.1f} s, {len(image_rel)} images "
         f"{rig['c2'].camera.width}x{rig['c2'].camera.height}")
     world = build_world(scene)
-    _STATE.update(world=world, rig=rig, poses=poses_yard, seed=scene.seed, tmp=tmp, image_rel=image_rel,
-                  rays={c: rc.camera.pixel_rays() for c, rc in rig.items()},
-                  rays_ext={c: _extended_rays(rc.camera) for c, rc in rig.items()})
-    tasks = sorted(image_rel)
-    workers = workers or min(os.cpu_count() or 1, 4)
-    results = []
+    tasks = [(fi, cam, poses_yard[fi], image_rel[(fi, cam)]) for fi, cam in sorted(image_rel)]
+    # Chunks of a few images (a task's overhead is small beside a render, each worker
+    # builds the cameras' rays once): the render work goes to Dask, the world once to
+    # every worker.
+    parts = chunks(tasks, max(1, len(tasks) // 4))
+    pool = Workers.here(log=log) if (workers or default_workers()) <= 1 or len(tasks) <= 1 \
+        else Workers(min(workers or default_workers(), 4), log=log)
     try:
-        if workers > 1 and len(tasks) > 1:
-            ctx = mp.get_context("fork")
-            pool = ctx.Pool(workers)
-            try:
-                for i, r in enumerate(pool.imap_unordered(_render_task, tasks, chunksize=1)):
-                    results.append(r)
-                    _progress(log, i + 1, len(tasks), t0)
-                pool.close()  # let the workers exit on their own: a SIGTERM makes glog dump stacks
-            except BaseException:
-                pool.terminate()
-                raise
-            finally:
-                pool.join()
-        else:
-            for i, task in enumerate(tasks):
-                results.append(_render_task(task))
-                _progress(log, i + 1, len(tasks), t0)
+        shared = pool.share(world)
+        results = [r for part in pool.map(_render_chunk, [(shared, rig, scene.seed, str(tmp), c) for c in parts],
+                                          label="simulate", sizes=[len(c) for c in parts], unit="images", final=False)
+                   for r in part]
     finally:
-        _STATE.clear()
+        pool.close()
 
     write_rig(tmp / "survey" / "rig.yaml", survey_rig)
     write_frames(tmp / "survey" / "frames.csv", frames)
@@ -228,7 +218,7 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
         os.replace(tmp / sub, dst)
     shutil.rmtree(tmp)
     dt = time.time() - t0
-    log(f"simulate: wrote {workspace}/survey and {workspace}/truth in {dt:.1f} s "
+    log(f"simulate: wrote {workspace}/survey and {workspace}/truth ({len(tasks)} images) in {dt:.1f} s "
         f"({dt / max(len(tasks), 1):.2f} s per image)")
     return {"frames": len(frames), "images": len(tasks), "seconds": dt}
 
@@ -242,13 +232,6 @@ def simulate_random(seed: int, workspace, overwrite: bool = False, workers: int 
     log(f"simulate: random yard {doc['name']}: {len(doc['containers'])} containers, {doc['weather']}, "
         f"image_scale {doc['image_scale']:.4g}")
     return simulate(f"random:{seed}", workspace, overwrite=overwrite, workers=workers, log=log, scene_doc=doc)
-
-
-def _progress(log, done, total, t0):
-    if done == total or done % max(1, total // 10) == 0:
-        el = time.time() - t0
-        log(f"simulate: {done}/{total} images rendered, {el:.0f} s elapsed, "
-            f"about {el / done * (total - done):.0f} s left")
 
 
 def labelled_boxes(stats, trunc, min_px):
