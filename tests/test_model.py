@@ -412,3 +412,23 @@ def test_a_far_face_with_sparse_points_is_still_a_container():
     assert len(models) == 1 and models[0]["tracks"] == ["c2:2", "c3:1"]
     assert np.linalg.norm(np.array(models[0]["center"][:2]) - centre) < 0.3
     assert build_models(tracks[:1], 0.0, ModelConfig()) == []
+
+
+def test_a_plain_wall_split_by_a_featureless_band_is_as_high_as_all_its_points():
+    """A plain wall's points: a textured lower band and the top rail, 0.7 m of bare steel
+    between them (more than DBSCAN's 0.6 m).  The largest cluster, the one fitted, is the
+    lower band, below 60 % of any container's height; the model stands, its height being
+    that of all the track's points on its footprint."""
+    rng = np.random.default_rng(5)
+    centre = (5.0, 5.8)
+    t = track(rng, "c1:1", centre, 0.0, "20ft", "c1")
+    face_y = centre[1] - SIZE_CLASSES["20ft"][1] / 2
+    low = np.c_[rng.uniform(2.1, 7.9, 260), np.full(260, face_y), rng.uniform(0.3, 1.3, 260)]
+    rail = np.c_[rng.uniform(2.1, 7.9, 120), np.full(120, face_y), rng.uniform(2.0, 2.55, 120)]
+    t.xyz = np.concatenate([low, rail]) + rng.normal(0, 0.01, (380, 3))
+    t.point_ids = np.arange(len(t.xyz))
+    from vat.model.points import split_objects
+    parts = split_objects(t.xyz)
+    assert len(parts) == 2 and np.percentile(parts[0][:, 2], 98) < 0.6 * 2.591  # the lower band
+    models = build_models([t], 0.0, ModelConfig())
+    assert len(models) == 1 and np.linalg.norm(np.array(models[0]["center"][:2]) - centre) < 0.3

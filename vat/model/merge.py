@@ -16,6 +16,9 @@ MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's
 # edge; points that stay below 60 % of that (1.55 m) belong to something lower than any
 # container: a car (about 1.5 m), a stack of pallets.
 MIN_HEIGHT_SHARE = 0.6
+# a track's point lies on a model when it stands within this of its footprint (the support
+# rule of ``group_tracks``)
+SUPPORT_MARGIN_M = 0.3
 
 
 def _footprint_iou(a: Cuboid, b: Cuboid, of_smaller: bool = False) -> float:
@@ -109,7 +112,7 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
         for i in range(n):
             if fits[i] is not None or not len(clouds[i]):
                 continue
-            share = [(float(fits[j].contains_xy(clouds[i][:, :2], margin=0.3).mean()), j) for j in fitted]
+            share = [(float(fits[j].contains_xy(clouds[i][:, :2], margin=SUPPORT_MARGIN_M).mean()), j) for j in fitted]
             if share:
                 best, j = max(share)
                 if best >= support:
@@ -120,13 +123,23 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     return list(groups.values())
 
 
-def _drop_non_containers(fitted, tracks, ground_z):
+def _drop_non_containers(fitted, tracks, ground_z, clouds=None):
     """Models that are no container, or add nothing: one whose points stay below
     ``MIN_HEIGHT_SHARE`` of its height (lower than any container), and one left unplaced
     (its cost flat over more than half a container's width) whose identity, if any, a
     placed model already carries: nothing fixes where it stands, and nothing new says
-    which container it is."""
-    fitted = [f for f in fitted if np.percentile(f[2][:, 2] - ground_z, 98) >= MIN_HEIGHT_SHARE * f[1].size[2]]
+    which container it is.
+
+    ``clouds``: each track's cleaned points (all its DBSCAN clusters).  A model's height is
+    then that of its tracks' points on its footprint, not only of the clusters it was
+    fitted to: a plain wall's featureless band splits one face into clusters, and the
+    largest may be its lower half."""
+    def top(g, fit, pts):
+        if clouds is not None:
+            near = np.concatenate([clouds[i] for i in g] + [pts])
+            pts = near[fit.contains_xy(near[:, :2], margin=SUPPORT_MARGIN_M)]
+        return np.percentile(pts[:, 2] - ground_z, 98)
+    fitted = [f for f in fitted if top(*f) >= MIN_HEIGHT_SHARE * f[1].size[2]]
 
     def identity(g):
         return {(k, v) for k, v in zip(("tag", "code"), _group_identity(tracks, g)) if v is not None}

@@ -113,7 +113,7 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     fitted = [(g, *fit_group(g)) for g in groups]
     fitted = [f for f in fitted if f[1] is not None]
     fitted = _absorb_supported(fitted, tracks, fit_group, apart)
-    fitted = _separate(_drop_non_containers(fitted, tracks, ground_z), fit_group)
+    fitted = _separate(_drop_non_containers(fitted, tracks, ground_z, clouds=cleaned), fit_group)
 
     def observations(g):
         return [o for i in g for o in tracks[i].observations]
