@@ -56,6 +56,7 @@ def cmd_compare(a):
         cells = ["{AP:.3f} / {AP50:.3f} / {AP75:.3f} / {AR:.3f}".format(**{k: scores[t][s][k] or 0.0 for k in KEYS})
                  for t in scores]
         print(f"{s:<12}" + "".join(f"{c:>34}" for c in cells))
+    out.mkdir(parents=True, exist_ok=True)
     (out / "compare.json").write_text(json.dumps(scores, indent=1))
 
 
