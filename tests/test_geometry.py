@@ -87,7 +87,6 @@ def test_project_beyond_90_degrees():
 def test_cam_from_world_matches_pycolmap_rig_composition():
     """COLMAP: cam_from_world = cam_from_rig * rig_from_world, with rig = body."""
     rig = spot_cam_rig()
-    rng = np.random.default_rng(4)
     T_vision_body = make_T(so3_exp([0, 0, 0.7]), [3.0, -1.0, 0.52])
     for name, rc in rig.items():
         ours = cam_from_world(T_vision_body, rc.T_body_camera)

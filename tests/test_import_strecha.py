@@ -21,7 +21,7 @@ def _scene(tmp_path, n=3, W=96, H=64):
         R = rot_z(0.2 * i) @ rot_x(-1.5)
         t = np.array([i * 0.5, -3.0, 1.0])
         poses.append((R, t))
-        K = f"100 0 47.5\n0 101 31.5\n0 0 1\n"
+        K = "100 0 47.5\n0 101 31.5\n0 0 1\n"
         txt = K + "0 0 0\n" + "".join(" ".join(f"{v:.9f}" for v in r) + "\n" for r in R) \
             + " ".join(f"{v}" for v in t) + f"\n{W} {H}\n"
         (scene / "gt_dense_cameras" / f"{i:04d}.jpg.camera").write_text(txt)

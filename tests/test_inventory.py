@@ -39,7 +39,7 @@ def test_inventory_files(tiny_workspace, tmp_path):
     (ws / "models.json").write_text(json.dumps({"kind": "cuboid", "containers": models}))
     items = write_inventory(ws, log=lambda *a: None)
     inv = json.loads((ws / "inventory.json").read_text())
-    assert inv["count"] == 2 and inv["frame"] == "vision"
+    assert inv["count"] == 2 and inv["frame"] == "vision" and inv["containers"] == items
     for key in ("id", "tag_id", "iso_code", "center", "size_class", "heading_deg", "footprint", "n_points",
                 "tracks", "cameras", "first_frame", "last_frame", "uncertainty_m"):
         assert key in inv["containers"][0]

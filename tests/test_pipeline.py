@@ -1,6 +1,5 @@
 """vat run over a workspace: the stages in order, cached, resumable."""
 import json
-import shutil
 
 import pytest
 

@@ -7,7 +7,6 @@ tiny simulated survey with the noisy-truth stand-in detector of tools/compare_tr
 """
 import importlib.util
 import json
-import shutil
 import zipfile
 from pathlib import Path
 

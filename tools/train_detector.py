@@ -746,7 +746,6 @@ def targets(boxes, ignore, size, alpha=0.54, beta=0.54):
 
 
 def losses(heat_logit, dist, heat_t, ign, reg_t, regw, torch):
-    import torch.nn.functional as F
     p = torch.sigmoid(heat_logit).clamp(1e-4, 1 - 1e-4)
     pos = (heat_t >= 1.0 - 1e-6).float()
     neg = (1 - pos) * (1 - ign)

@@ -27,7 +27,6 @@ def build_backbone(name: str = "efficientnet-lite0", pretrained: bool = True):
     """A torch module: images (B, 3, H, W) RGB 0..1, H and W multiples of 32 ->
     [f8, f16, f32] feature maps.  ``pretrained``: the packaged ImageNet weights (else random,
     for tests of shape only)."""
-    import torch
     from torch import nn
     from efficientnet_lite_pytorch import EfficientNet
 

@@ -22,7 +22,7 @@ KEYS = ("AP", "AP50", "AP75", "AR")
 def cmd_compare(a):
     from vat.config import DetectConfig
     from vat.detect import detect_workspace
-    from vat.evaluate_detections import evaluate_detections, evaluate_photos, format_tables, held_out_photos, rows_of
+    from vat.evaluate_detections import evaluate_detections, evaluate_photos, format_tables, held_out_photos
     out = Path(a.out)
     scores, rows = {}, []
     for model in a.model:

@@ -16,7 +16,6 @@ NECK_WIDTH = 96
 
 
 def build_net(backbone: str = "efficientnet-lite0", pretrained: bool = True, width: int = NECK_WIDTH):
-    import torch
     from torch import nn
     import torch.nn.functional as F
 

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from ..geometry import FisheyeCamera, invert_T, transform_points
-from .textures import Backdrop, Texture, tag_bitmap
+from .textures import Backdrop, Texture
 
 FACE_NAMES = ("-x", "+x", "-y", "+y", "-z", "+z")
 _PAIRS8 = list(combinations(range(8), 2))
