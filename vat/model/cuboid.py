@@ -84,17 +84,20 @@ def _surface_distance(xyz, centre_xy, yaw, L, W, H, ground_z):
     return np.sqrt(dist ** 2 + np.where(in_fp, 0, above ** 2))
 
 
+def _box_frame(xy, centre_xy, yaw):
+    """Plan coordinates (u along the box's length, v across it) of points or cameras
+    (N, 2 or more) in the frame of a box at ``centre_xy`` turned by ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = np.atleast_2d(np.asarray(xy, float))[:, :2] - centre_xy
+    return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+
+
 def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     """Points on a wall of the box that faces away from every camera (``eye_xy``, (K, 2):
     where the track was seen from): the box would hide them.  This is what tells a box
     standing behind a seen face from one standing in front of it, on the cameras' side."""
     L, W, _ = size
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = xyz[:, :2] - centre_xy
-    u = c * d[:, 0] + s * d[:, 1]
-    v = -s * d[:, 0] + c * d[:, 1]
-    e = np.atleast_2d(np.asarray(eye_xy, float)) - centre_xy
-    eu, ev = c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1]
+    (u, v), (eu, ev) = _box_frame(xyz, centre_xy, yaw), _box_frame(eye_xy, centre_xy, yaw)
     on_u = (np.abs(u) - L / 2) > (np.abs(v) - W / 2)  # nearest wall: an end (+-u) or a side (+-v)
     # the wall at +u faces away from every camera when all of them stand at smaller u than
     # the point (and so on for -u, +-v)
@@ -110,12 +113,7 @@ def _to_seen_wall(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     A point a little inside a seen long side near its end is nearest to the end wall, which
     faces away: it is off the seen surface by its small distance to the side, no more."""
     L, W, _ = size
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = xyz[:, :2] - centre_xy
-    u = c * d[:, 0] + s * d[:, 1]
-    v = -s * d[:, 0] + c * d[:, 1]
-    e = np.atleast_2d(np.asarray(eye_xy, float)) - centre_xy
-    eu, ev = c * e[:, 0] + s * e[:, 1], -s * e[:, 0] + c * e[:, 1]
+    (u, v), (eu, ev) = _box_frame(xyz, centre_xy, yaw), _box_frame(eye_xy, centre_xy, yaw)
     out = np.full(len(u), np.inf)
     over_v, over_u = np.maximum(np.abs(v) - W / 2, 0), np.maximum(np.abs(u) - L / 2, 0)
     for seen, dist in ((eu.max() > L / 2, np.hypot(u - L / 2, over_v)), (eu.min() < -L / 2, np.hypot(u + L / 2, over_v)),
