@@ -80,6 +80,18 @@ def test_hidden_by_agrees_with_walking_each_segment():
     assert (got != walked).sum() <= 2 and got.sum() > 20
 
 
+def test_hidden_by_in_blocks_is_the_same_test(monkeypatch):
+    import vat.model.cuboid as C
+    rng = np.random.default_rng(8)
+    occ = [Occluder(tuple(rng.uniform(-6, 6, 2)), float(rng.uniform(-np.pi, np.pi)), (12.19, 2.44, 2.9), 0.0)
+           for _ in range(3)]
+    eyes = np.c_[rng.uniform(-10, 10, (9, 2)), rng.uniform(0.3, 1.5, 9)]
+    pts = np.c_[rng.uniform(-10, 10, (500, 2)), rng.uniform(0.0, 3.5, 500)]
+    whole = hidden_by(eyes, pts, occ)
+    monkeypatch.setattr(C, "HIDDEN_BLOCK", 9 * 37)  # blocks of 37 points, the last one short
+    assert (C.hidden_by(eyes, pts, occ) == whole).all() and whole.any()
+
+
 def test_a_point_on_a_wall_facing_away_from_every_camera():
     from vat.model.cuboid import _seen_through
     rng = np.random.default_rng(3)

@@ -176,11 +176,19 @@ class Occluder:
         return cls(tuple(float(v) for v in fit.centre[:2]), float(fit.yaw), tuple(fit.size), float(fit.ground_z))
 
 
+HIDDEN_BLOCK = 1 << 18  # segments per block of ``hidden_by`` (2 MB per float64 temporary)
+
+
 def hidden_by(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
     """(K, N) mask: the segment from camera centre ``eyes[k]`` to point ``pts[n]`` passes
     through one of the ``occluders`` (slab test in each box's own frame) before it reaches
-    the point."""
+    the point.  Points are taken in blocks of at most ``HIDDEN_BLOCK`` segments: the test's
+    temporaries are (K, N) arrays, and a whole shortlist's spread samples seen from every
+    camera of a long track made them hundreds of megabytes."""
     eyes, pts = np.asarray(eyes, float), np.asarray(pts, float)
+    block = max(1, HIDDEN_BLOCK // max(len(eyes), 1))
+    if len(pts) > block:
+        return np.concatenate([hidden_by(eyes, pts[i:i + block], occluders) for i in range(0, len(pts), block)], axis=1)
     out = np.zeros((len(eyes), len(pts)), bool)
     both = np.concatenate([eyes, pts])
     span_lo, span_hi = both.min(axis=0), both.max(axis=0)  # every segment lies in this box
