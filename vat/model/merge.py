@@ -135,8 +135,8 @@ def _drop_non_containers(fitted, tracks, ground_z, clouds=None):
     fitted to: a plain wall's featureless band splits one face into clusters, and the
     largest may be its lower half."""
     def top(g, fit, pts):
-        if clouds is not None:
-            near = np.concatenate([clouds[i] for i in g] + [pts])
+        if clouds is not None:  # the fitted points are the groups' largest clusters, among these
+            near = np.concatenate([clouds[i] for i in g])
             pts = near[fit.contains_xy(near[:, :2], margin=SUPPORT_MARGIN_M)]
         return np.percentile(pts[:, 2] - ground_z, 98)
     fitted = [f for f in fitted if top(*f) >= MIN_HEIGHT_SHARE * f[1].size[2]]
