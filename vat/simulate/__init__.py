@@ -195,8 +195,8 @@ def simulate(scene_path, workspace, overwrite: bool = False, workers: int | None
     # builds the cameras' rays once): the render work goes to Dask, the world once to
     # every worker.
     parts = chunks(tasks, max(1, len(tasks) // 4))
-    pool = Workers.here(log=log) if (workers or default_workers()) <= 1 or len(tasks) <= 1 \
-        else Workers(min(workers or default_workers(), 4), log=log)
+    n = min(workers or default_workers(), 4)
+    pool = Workers.here(log=log) if n <= 1 or len(tasks) <= 1 else Workers(n, log=log)
     try:
         shared = pool.share(world)
         results = [r for part in pool.map(_render_chunk, [(shared, rig, scene.seed, str(tmp), c) for c in parts],
