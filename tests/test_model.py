@@ -221,32 +221,45 @@ def test_own_points_bar_is_strict_unless_it_leaves_too_few(monkeypatch):
 
 def test_a_model_nothing_places_or_names_is_dropped(monkeypatch):
     """A model whose cost stays flat over more than half a container's width, with no tag
-    and no firm code, is clutter (a pallet stack beside a container): it is dropped; the
-    same model with a tag is kept, since that container exists wherever it stands; so is
-    one whose class is undecided where another class as good is placed."""
+    and no firm code, beside a placed container it may be part of, is clutter (a pallet
+    stack beside a container): it is dropped; the same model with a tag is kept, since
+    that container exists wherever it stands; so is one whose class is undecided where
+    another class as good is placed, and one that reaches no placed model (a container
+    of its own whose ends nothing showed)."""
     import vat.model.merge as G  # which refits an unplaced model in every class
     import vat.model.stage as M  # build_models calls fit_cuboid from there
     from vat.model import Cuboid
     rng = np.random.default_rng(4)
 
-    def cuboid(cls, unc):
-        return Cuboid(np.array([5.0, 5.0, 1.3]), 0.0, cls, SIZE_CLASSES[cls], 0.0, 1.0, 0.02, unc, 60)
-    # (the fit, every class's refit with its cost, the tag, models kept)
-    for fit, classes, tag, kept in ((cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, None, 0),
-                                    (cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, 7, 1),
-                                    (cuboid("20ft", 0.2), {"20ft": (cuboid("20ft", 0.2), 1.0)}, None, 1),
-                                    # a 40 ft box slides along the one face seen; a 20 ft box as good stands still
-                                    (cuboid("40ft", 3.0), {"40ft": (cuboid("40ft", 3.0), 1.0),
-                                                           "20ft": (cuboid("20ft", 0.2), 1.03)}, None, 1),
-                                    # ... but not when it explains the evidence worse
-                                    (cuboid("40ft", 3.0), {"40ft": (cuboid("40ft", 3.0), 1.0),
-                                                           "20ft": (cuboid("20ft", 0.2), 1.2)}, None, 0)):
+    def cuboid(cls, unc, y=5.0):
+        return Cuboid(np.array([5.0, y, 1.3]), 0.0, cls, SIZE_CLASSES[cls], 0.0, 1.0, 0.02, unc, 60)
+    # beside it, 0.56 m from its footprint: a placed container (within the 2 m it may move)
+    placed = cuboid("20ft", 0.1, y=8.0)
+    # (the fit, every class's refit with its cost, the tag, the neighbour there, models kept)
+    for fit, classes, tag, beside, kept in (
+            (cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, None, True, 0),
+            (cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, None, False, 1),
+            (cuboid("20ft", 2.0), {"20ft": (cuboid("20ft", 2.0), 1.0)}, 7, True, 1),
+            (cuboid("20ft", 0.2), {"20ft": (cuboid("20ft", 0.2), 1.0)}, None, True, 1),
+            # a 40 ft box slides along the one face seen; a 20 ft box as good stands still
+            (cuboid("40ft", 3.0), {"40ft": (cuboid("40ft", 3.0), 1.0),
+                                   "20ft": (cuboid("20ft", 0.2), 1.03)}, None, True, 1),
+            # ... but not when it explains the evidence worse
+            (cuboid("40ft", 3.0), {"40ft": (cuboid("40ft", 3.0), 1.0),
+                                   "20ft": (cuboid("20ft", 0.2), 1.2)}, None, True, 0)):
         refit = Cuboid(**{**fit.__dict__, "alternatives": {k: f for k, (f, _) in classes.items()},
                           "class_costs": {k: c for k, (_, c) in classes.items()}})
-        monkeypatch.setattr(M, "fit_cuboid", lambda *a, fit=fit, refit=refit, **k: refit if k.get("per_class") else fit)
-        monkeypatch.setattr(G, "fit_cuboid", lambda *a, refit=refit, **k: refit)
+
+        def fake(xyz, *a, fit=fit, refit=refit, **k):
+            if xyz[:, 1].mean() > 6.5:
+                return placed
+            return refit if k.get("per_class") else fit
+        monkeypatch.setattr(M, "fit_cuboid", fake)
+        monkeypatch.setattr(G, "fit_cuboid", fake)
         t = TrackCloud("c1:1", rng.uniform([2, 3.8, 0.5], [8, 3.85, 2.5], (400, 3)), np.arange(400), [], tag_id=tag)
-        assert len(build_models([t], 0.0, ModelConfig())) == kept
+        n = TrackCloud("c2:1", rng.uniform([2, 6.78, 0.5], [8, 6.83, 2.5], (400, 3)), np.arange(400, 800), [])
+        models = build_models([t, n] if beside else [t], 0.0, ModelConfig())
+        assert len(models) == kept + beside
 
 
 def _door_end_only(rng, x0, door_y=4.0, strip=0.45):
@@ -267,16 +280,18 @@ def _door_end_only(rng, x0, door_y=4.0, strip=0.45):
 
 
 def test_a_door_end_kept_out_of_its_neighbours_stands_between_them():
-    """One wall fits a long side as well as a door end, and the oblique frames, where the
-    neighbours hide the sides, favour the long side; the neighbours' footprints, which a
-    container cannot stand in, leave only the door end between them."""
+    """One wall fits a long side as well as a door end.  In the oblique frames the
+    neighbours hide the sides, so the whole box's image grows past the track boxes; the
+    door end's own image still explains them, a long side's (twice as wide) does not: the
+    fit stands as the door end, with the neighbours' footprints to avoid or without."""
     from vat.geometry import footprint
     rng = np.random.default_rng(1)
     L, W, H = SIZE_CLASSES["20ft"]
     L40 = SIZE_CLASSES["40ft"][0]
     t = _door_end_only(rng, 6.6)
     free = fit_cuboid(t.xyz, t.observations, 0.0, size_class="20ft")
-    assert heading_error_deg(free.yaw, 0.0) < 2.0  # lying along the row: what the wall alone says
+    assert heading_error_deg(free.yaw, np.pi / 2) < 2.0
+    assert np.linalg.norm(free.centre[:2] - (6.6, 4.0 + L / 2)) < 0.35
     neighbours = [footprint((6.6 + d * (W + 0.25), 4.0 + L40 / 2), L40, W, np.pi / 2) for d in (-1, 1)]
     fit = fit_cuboid(t.xyz, t.observations, 0.0, size_class="20ft", avoid=neighbours)
     assert heading_error_deg(fit.yaw, np.pi / 2) < 2.0
@@ -432,3 +447,61 @@ def test_a_plain_wall_split_by_a_featureless_band_is_as_high_as_all_its_points()
     assert len(parts) == 2 and np.percentile(parts[0][:, 2], 98) < 0.6 * 2.591  # the lower band
     models = build_models([t], 0.0, ModelConfig())
     assert len(models) == 1 and np.linalg.norm(np.array(models[0]["center"][:2]) - centre) < 0.3
+
+
+def test_a_point_two_side_by_side_tracks_share_stays_with_the_box_it_is_central_in():
+    """One camera saw A and B side by side; A's loose boxes reach over B's near edge, so a
+    point on B's face near that edge is in both clouds: it stays with B, where it stands
+    nearer the box's centre.  Points only one track holds, and tracks not seen apart,
+    keep all their points."""
+    from vat.model.points import claim_shared_points
+    cam = RIG["c1"].camera
+    T = np.eye(4)
+
+    def box(x0, x1):  # the image of the plane z = 10 between x0 and x1, 2 m high
+        uv, _ = cam.project(np.array([[x0, -1.0, 10.0], [x1, 1.0, 10.0], [x0, 1.0, 10.0], [x1, -1.0, 10.0]]))
+        return np.r_[uv.min(axis=0), uv.max(axis=0)]
+    frames = [0, 1, 2]
+
+    def tr(name, x0, x1, pts, ids):
+        obs = [Observation(cam, T, box(x0, x1), np.zeros(3)) for _ in frames]
+        return TrackCloud(name, np.array(pts, float), np.array(ids), obs, frames=list(frames))
+    a = tr("c1:1", -3.0, 0.3, [[-1.5, 0, 10], [0.25, 0, 10]], [1, 2])  # A's box reaches 0.3 m over
+    b = tr("c1:2", 0.0, 3.0, [[0.25, 0, 10], [1.5, 0, 10]], [2, 3])
+    keep = claim_shared_points([a, b], {(0, 1)})
+    assert keep[0].tolist() == [True, False] and keep[1].tolist() == [True, True]
+    keep = claim_shared_points([a, b], set())
+    assert keep[0].all() and keep[1].all()
+    # the point nearer A's centre than B's goes to A
+    a2 = tr("c1:1", -3.0, 0.3, [[-1.5, 0, 10], [-0.1, 0, 10]], [1, 2])
+    b2 = tr("c1:2", -0.2, 3.0, [[-0.1, 0, 10], [1.5, 0, 10]], [2, 3])
+    keep = claim_shared_points([a2, b2], {(0, 1)})
+    assert keep[0].tolist() == [True, True] and keep[1].tolist() == [False, True]
+
+
+def test_a_box_reaching_out_of_view_is_clipped_at_the_image_edge():
+    """Samples beyond the lens's field of view land where their direction leaves the image,
+    so a box whose far end is beside or behind the camera still has an image (clipped at
+    the edge, as the track box is) instead of counting as unseen."""
+    from vat.model.cuboid import _BoxViews, _beyond_view
+    cam = RIG["c1"].camera
+    P = np.array([[1.0, 0.0, -1.0], [0.0, -1.0, -2.0], [0.1, 0.0, 1.0]])  # 135 and 153 deg off the axis; in view
+    uv, valid = cam.project(P)
+    assert valid.tolist() == [False, False, True]
+    out = _beyond_view(cam, P, uv, valid)
+    assert np.allclose(out[0], [cam.width, cam.cy]) and np.allclose(out[1], [cam.cx, 0.0])
+    assert np.allclose(out[2], uv[2])
+    # a box to the camera's right from 4 m ahead to 4 m behind it (camera frame: x right,
+    # y down, z ahead; corners in ``box_corners``' order): its image runs to the right edge
+    from vat.model.cuboid import _EDGE_WEIGHTS
+    rect = [(1.5, -4.0), (3.9, -4.0), (3.9, 4.0), (1.5, 4.0)]
+    corners = np.array([[x, y, z] for y in (1.0, -1.5) for x, z in rect])
+    samples = _EDGE_WEIGHTS @ corners
+    uv, valid = cam.project(samples)
+    assert not valid.all() and valid.any()
+    pts = _beyond_view(cam, samples, uv, valid)
+    size = [cam.width, cam.height]
+    seen = np.r_[np.clip(pts.min(axis=0), 0, size), np.clip(pts.max(axis=0), 0, size)]
+    assert seen[2] == cam.width and seen[0] > cam.cx
+    ob = Observation(cam, np.eye(4), seen, np.zeros(3))
+    assert _BoxViews([ob]).cost(corners) < 1e-9  # its image, clipped at the edge: not an unseen view

@@ -254,7 +254,7 @@ class _BoxViews:
                         np.array([o.centre for o in obs], float))
                        for obs in by_cam.values()]
 
-    def cost(self, corners: np.ndarray, occluders: list | None = None) -> float:
+    def cost(self, corners: np.ndarray, occluders: list | None = None, face: tuple | None = None) -> float:
         """Mean over the views of 1 - IoU between the box's image (the bounding box of its
         projected edges, clipped to the image) and the track box; 1 where it is unseen.
 
@@ -262,35 +262,121 @@ class _BoxViews:
         the camera saw of the container, so the box's image is then made of the edge points
         that no occluder hides (the segment from the camera to the point passes through
         none): the far part of a container standing between neighbours, hidden behind
-        them, is neither demanded nor penalised by the track boxes."""
+        them, is neither demanded nor penalised by the track boxes.
+
+        ``face``: the end wall that carries the track's points (its two bottom corners'
+        indices, ``end_face``).  A track box then need only be explained by that wall's
+        image, where it is explained better so: in a row seen end-on the cameras see a door
+        end and nothing of the walls behind it, hidden by neighbours that may not be
+        modelled yet, so the whole box's image, which grows as the cameras pass, would
+        count against the right box and for one lying along the row.  (Not a long side:
+        the whole box adds only the end's sliver to its image, and where part of the side
+        is hidden, a car before it, the end's sliver is what pins the box along it.)"""
         if not self.n:
             return 0.0
-        pts = (_fine_weights(corners) if occluders else _EDGE_WEIGHTS) @ corners
+        fine = bool(occluders)
+        pts = (_fine_weights(corners) if fine else _EDGE_WEIGHTS) @ corners
+        n_box = len(pts)
+        if face is not None:
+            pts = np.concatenate([pts, _face_weights(corners, face, fine) @ corners])
         total = 0.0
         for cam, R, t, boxes, eyes in self.groups:
             k = len(boxes)
             P = np.matmul(pts, R.transpose(0, 2, 1)) + t[:, None, :]
             uv, valid = cam.project(P.reshape(-1, 3))
-            valid = valid.reshape(k, -1).all(axis=1)
+            uv = _beyond_view(cam, P.reshape(-1, 3), uv, valid)
+            valid = valid.reshape(k, -1)
             # (2, k, n): u and v each contiguous along the samples, which are reduced
-            uv = np.where(np.isfinite(uv), uv, 0.0).T.reshape(2, k, -1)
+            uv = uv.T.reshape(2, k, -1)
+            seen = ~hidden_by(eyes, pts, occluders) if occluders else None  # (k, n)
             size = np.array([cam.width, cam.height], float)
-            if occluders:
-                seen = ~hidden_by(eyes, pts, occluders)  # (k, n)
-                valid &= seen.any(axis=1)
-                big = np.where(seen, uv, np.inf).min(axis=2).T, np.where(seen, uv, -np.inf).max(axis=2).T
-                lo_raw = np.where(np.isfinite(big[0]), big[0], 0.0)
-                hi_raw = np.where(np.isfinite(big[1]), big[1], 0.0)
-            else:
-                lo_raw, hi_raw = uv.min(axis=2).T, uv.max(axis=2).T
-            lo, hi = np.clip(lo_raw, 0, size), np.clip(hi_raw, 0, size)
-            ok = valid & ((hi - lo) >= 1).all(axis=1)
-            ix = np.maximum(0.0, np.minimum(hi[:, 0], boxes[:, 2]) - np.maximum(lo[:, 0], boxes[:, 0]))
-            iy = np.maximum(0.0, np.minimum(hi[:, 1], boxes[:, 3]) - np.maximum(lo[:, 1], boxes[:, 1]))
-            inter = ix * iy
-            union = np.prod(hi - lo, axis=1) + np.prod(boxes[:, 2:] - boxes[:, :2], axis=1) - inter
-            total += float(np.where(ok, 1.0 - inter / np.maximum(union, 1e-9), 1.0).sum())
+            cost = _image_cost(uv[:, :, :n_box], valid[:, :n_box], None if seen is None else seen[:, :n_box], boxes, size)
+            if face is not None:
+                cost = np.minimum(cost, _image_cost(uv[:, :, n_box:], valid[:, n_box:],
+                                                    None if seen is None else seen[:, n_box:], boxes, size))
+            total += float(cost.sum())
         return total / self.n
+
+
+def _image_cost(uv, valid, seen, boxes, size) -> np.ndarray:
+    """Per view (k), 1 - IoU of the bounding box of the samples' images (``uv`` (2, k, n),
+    ``valid`` (k, n); ``seen`` (k, n) or None: the samples no occluder hides) with the
+    track box; 1 where no sample projects or nothing is seen."""
+    ok = valid.any(axis=1)
+    if seen is not None:
+        ok &= seen.any(axis=1)
+        lo_raw = np.where(seen, uv, np.inf).min(axis=2).T
+        hi_raw = np.where(seen, uv, -np.inf).max(axis=2).T
+        lo_raw = np.where(np.isfinite(lo_raw), lo_raw, 0.0)
+        hi_raw = np.where(np.isfinite(hi_raw), hi_raw, 0.0)
+    else:
+        lo_raw, hi_raw = uv.min(axis=2).T, uv.max(axis=2).T
+    lo, hi = np.clip(lo_raw, 0, size), np.clip(hi_raw, 0, size)
+    ok &= ((hi - lo) >= 1).all(axis=1)
+    ix = np.maximum(0.0, np.minimum(hi[:, 0], boxes[:, 2]) - np.maximum(lo[:, 0], boxes[:, 0]))
+    iy = np.maximum(0.0, np.minimum(hi[:, 1], boxes[:, 3]) - np.maximum(lo[:, 1], boxes[:, 1]))
+    inter = ix * iy
+    union = np.prod(hi - lo, axis=1) + np.prod(boxes[:, 2:] - boxes[:, :2], axis=1) - inter
+    return np.where(ok, 1.0 - inter / np.maximum(union, 1e-9), 1.0)
+
+
+def _beyond_view(cam, P: np.ndarray, uv: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``uv`` with the samples beyond the lens's field of view (``valid`` False) put where
+    their direction from the optical axis leaves the image: a box that reaches out of view
+    (a 40 ft container's far end beside or behind the camera that sees its door end) has
+    its image clipped at the image's edge, as the track box is, not the view counted as
+    one where the box is unseen.  (The lens maps the field of view's rim beyond the image
+    edge, so a sample past the rim lies beyond the edge in that direction.)"""
+    out = np.where(np.isfinite(uv), uv, 0.0)
+    if valid.all():
+        return out
+    bad = ~valid
+    d = P[bad, :2] * [cam.fx, cam.fy]  # the image direction (fisheye: radial from the centre)
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    d = np.where(n > 1e-12, d / np.maximum(n, 1e-12), [1.0, 0.0])
+    c = np.array([cam.cx, cam.cy])
+    size = np.array([cam.width, cam.height], float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reach = np.where(d > 0, (size - c) / d, np.where(d < 0, -c / d, np.inf))  # to each edge
+    out[bad] = c + np.min(reach, axis=1, keepdims=True) * d
+    return out
+
+
+# the walls by their bottom corners (``box_corners``' order): -v side, +u end, +v side, -u end
+WALLS = ((0, 1), (1, 2), (2, 3), (3, 0))
+_FACE_WEIGHTS: dict = {}
+
+
+def _face_weights(corners: np.ndarray, face: tuple, fine: bool) -> np.ndarray:
+    """Weights (M, 8) turning the box's corners into points along the four edges of one
+    wall (``face``: its bottom corners), as ``_EDGE_WEIGHTS`` (``fine``: as
+    ``_fine_weights``) sample the whole box's edges."""
+    a, b = face
+    width = round(float(np.linalg.norm(corners[b] - corners[a])), 3)
+    height = round(float(corners[a + 4, 2] - corners[a, 2]), 3)
+    key = (face, fine, width, height)
+    if key not in _FACE_WEIGHTS:
+        rows = []
+        for p, q, length in ((a, b, width), (a + 4, b + 4, width), (a, a + 4, height), (b, b + 4, height)):
+            m = int(np.ceil(length / OCCLUDED_EDGE_SPACING_M)) + 1 if fine else 7
+            s = np.linspace(0, 1, m)
+            w = np.zeros((m, 8))
+            w[:, p], w[:, q] = 1 - s, s
+            rows.append(w)
+        _FACE_WEIGHTS[key] = np.concatenate(rows)
+    return _FACE_WEIGHTS[key]
+
+
+def end_face(xyz: np.ndarray, centre_xy, yaw: float, size) -> tuple | None:
+    """The wall (bottom corners' indices, ``WALLS``) that most of the points lie nearest,
+    where it is an end wall of the box at ``centre_xy``, ``yaw`` (``size``); else None."""
+    L, W, _ = size
+    u, v = _box_frame(xyz, centre_xy, yaw)
+    on_u = (np.abs(u) - L / 2) > (np.abs(v) - W / 2)
+    counts = [int(np.sum(~on_u & (v < 0))), int(np.sum(on_u & (u > 0))), int(np.sum(~on_u & (v > 0))),
+              int(np.sum(on_u & (u < 0)))]
+    k = int(np.argmax(counts))
+    return WALLS[k] if k in (1, 3) else None
 
 
 @dataclass
@@ -389,12 +475,17 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
 
     def total(centre, yaw, size):
         corners = box_corners([centre[0], centre[1], ground_z], size, yaw)
-        return (point_cost(centre, yaw, size) + box_weight * views.cost(corners, occluders)
-                + penalty(centre, yaw, size))
+        face = None if occluders_given else end_face(xyz, centre, yaw, size)
+        return point_cost(centre, yaw, size) + box_weight * views.cost(corners, occluders, face) + penalty(centre, yaw, size)
 
+    # Without the other models as occluders, nothing says what hides the walls behind the
+    # face the points lie on: its own image may explain a track box (``_BoxViews.cost``).
+    # With them, only the whole box's unhidden image does: a longer box whose end would
+    # show beyond a neighbour and is not in the track boxes is then ruled out.
+    occluders_given = occluders
     shortlist = []
     classes = {size_class: SIZE_CLASSES[size_class]} if size_class in SIZE_CLASSES else SIZE_CLASSES
-    occluders_given, occluders = occluders, []  # none while ranking: see below
+    occluders = []  # none while ranking: see below
     for cls, size in classes.items():
         L, W, H = size
         ranked = []

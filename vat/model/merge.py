@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import convex_overlap_area
+from ..geometry import convex_overlap_area, footprint
 from ..unionfind import UnionFind
 from .clouds import TrackCloud
-from .cuboid import AVOID_WEIGHT, FLAT_SHARE, GROUP_REACH_M, REFIT_REACH_M, Cuboid, fit_cuboid, interpenetration
+from .cuboid import AVOID_WEIGHT, FLAT_SHARE, GROUP_REACH_M, OVERLAP_REACH_M, REFIT_REACH_M, Cuboid, fit_cuboid, interpenetration
 
 MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's whole scale found no other place
 # A container's walls rise to its roof, 2.59 m, and a camera on the ground sees their top
@@ -126,9 +126,9 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
 def _drop_non_containers(fitted, tracks, ground_z, clouds=None):
     """Models that are no container, or add nothing: one whose points stay below
     ``MIN_HEIGHT_SHARE`` of its height (lower than any container), and one left unplaced
-    (its cost flat over more than half a container's width) whose identity, if any, a
-    placed model already carries: nothing fixes where it stands, and nothing new says
-    which container it is.
+    (its cost flat over more than half a container's width) that may stand on a placed
+    model (``_may_be_part_of``) and whose identity, if any, a placed model already
+    carries: nothing fixes where it stands, and nothing new says which container it is.
 
     ``clouds``: each track's cleaned points (all its DBSCAN clusters).  A model's height is
     then that of its tracks' points on its footprint, not only of the clusters it was
@@ -146,7 +146,21 @@ def _drop_non_containers(fitted, tracks, ground_z, clouds=None):
     fitted = [_placed_class(f, tracks, ground_z) for f in fitted]
     placed = [fit.reported_uncertainty_m <= fit.size[1] / 2 for _, fit, _ in fitted]
     known = set().union(*(identity(g) for (g, _, _), p in zip(fitted, placed) if p))
-    return [f for f, p in zip(fitted, placed) if p or identity(f[0]) - known]
+    near = [not p and _may_be_part_of(fit, [f[1] for f, q in zip(fitted, placed) if q])
+            for (_, fit, _), p in zip(fitted, placed)]
+    return [f for f, p, n in zip(fitted, placed, near) if p or not n or identity(f[0]) - known]
+
+
+def _may_be_part_of(fit: Cuboid, placed: list) -> bool:
+    """Whether an unplaced fit, anywhere its uncertainty lets it stand (its box grown by
+    that much all round), reaches a placed model: it may then show a part of that
+    container, or clutter beside it.  One that reaches none is a container of its own
+    whose position along its face nothing fixes (a long side seen from afar, its ends
+    out of view)."""
+    unc = fit.reported_uncertainty_m
+    grown = footprint(fit.centre[:2], fit.size[0] + 2 * unc, fit.size[1] + 2 * unc, fit.yaw)
+    return any(convex_overlap_area(grown, p.footprint()) > 0 for p in placed
+               if np.linalg.norm(p.centre[:2] - fit.centre[:2]) < OVERLAP_REACH_M + 2 * unc)
 
 
 def _placed_class(f, tracks, ground_z):

@@ -91,3 +91,41 @@ def split_objects(xyz: np.ndarray, eps: float = 0.6, min_points: int = 8) -> lis
     labels = np.asarray(pc.cluster_dbscan(eps=eps, min_points=min_points))
     out = [xyz[labels == k] for k in range(labels.max() + 1)]
     return sorted(out, key=len, reverse=True)
+
+
+def claim_shared_points(tracks: list[TrackCloud], apart: set) -> list[np.ndarray]:
+    """Keep-masks over each track's cloud: a 3D point in the clouds of two tracks that one
+    camera saw side by side (``apart``, see ``vat.model.merge.seen_apart``) lies on one of
+    the two containers, and stays only with the track in whose boxes it stands nearer the
+    centre (median over the frames that show both, of the offset from the box centre as a
+    share of the box's half size, the larger of the two axes; a tie keeps it in both).
+    Features are taken from enlarged boxes, and in a tight row a box that reaches over the
+    0.25 m gap gives a track a strip of its neighbour's face, often in four of five frames:
+    the strip lies in the plane of door ends, and widens a door end into a long side."""
+    keep = [np.ones(len(t.xyz), bool) for t in tracks]
+    for i, j in sorted(apart):
+        a, b = tracks[i], tracks[j]
+        if len(a.point_ids) != len(a.xyz) or len(b.point_ids) != len(b.xyz):
+            continue  # no point IDs to tell shared points by
+        common, ia, ib = np.intersect1d(a.point_ids, b.point_ids, return_indices=True)
+        if not len(common):
+            continue
+        frames = set(a.frames) & set(b.frames)
+        xyz = a.xyz[ia]
+        off = []
+        for t in (a, b):
+            rows = []
+            for f, ob in zip(t.frames, t.observations):
+                if f not in frames:
+                    continue
+                uv, valid = ob.camera.project(transform_points(ob.cam_from_world, xyz))
+                x1, y1, x2, y2 = ob.box
+                half = np.maximum([(x2 - x1) / 2, (y2 - y1) / 2], 1e-6)
+                d = np.abs(uv - [(x1 + x2) / 2, (y1 + y2) / 2]) / half
+                rows.append(np.where(valid, d.max(axis=1), np.nan))
+            off.append(np.nanmedian(np.array(rows), axis=0) if rows else np.full(len(common), np.nan))
+        oa, ob_ = off
+        with np.errstate(invalid="ignore"):
+            keep[i][ia[oa > ob_]] = False
+            keep[j][ib[ob_ > oa]] = False
+    return keep

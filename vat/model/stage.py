@@ -1,6 +1,7 @@
 """The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from ..workspace import Workspace, read_cloud_index, read_identities, read_track
 from .clouds import Observation, TrackCloud
 from .cuboid import fit_cuboid
 from .merge import _absorb_supported, _drop_non_containers, _separate, _size_hint, group_tracks, seen_apart
-from .points import _own_points
+from .points import _own_points, claim_shared_points
 from .size import seen_end, settle_sizes, size_fields
 from .sphere import merge_spheres
 
@@ -72,7 +73,12 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
-    own = [_own_points(t, ground_z, cfg.cuboid_min_points) for t in tracks]
+    apart = seen_apart(tracks)
+    # the thesis' spheres (``kind: sphere``) take each track's points as they are
+    keep = (claim_shared_points(tracks, apart) if cfg.kind == "cuboid"
+            else [np.ones(len(t.xyz), bool) for t in tracks])
+    own = [_own_points(t if k.all() else replace(t, xyz=t.xyz[k], point_ids=t.point_ids[k]), ground_z,
+                       cfg.cuboid_min_points) for t, k in zip(tracks, keep)]
     cleaned = [xyz for xyz, _, _ in own]
     if cfg.kind == "sphere":
         clouds = []
@@ -90,7 +96,6 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
         ok = parts and len(parts[0]) >= cfg.cuboid_min_points
         fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
-    apart = seen_apart(tracks)
     groups = group_tracks(tracks, fits, cleaned, apart=apart)
     # An object found only at a sparse cloud's own spacing (``sparse_eps``) is weak
     # evidence: a far face, or a few stray points that a wider neighbourhood joins.  It is
