@@ -242,7 +242,8 @@ def _projected_box(ob: Observation, corners):
 
 class _BoxViews:
     """The track boxes a model must explain, stacked per camera so that a candidate box is
-    projected into all of them at once (``_projected_box`` per view, vectorised)."""
+    projected into all of them at once (``_projected_box`` per view, vectorised, except that a
+    box reaching out of the lens's view is clipped at the image edge: ``_beyond_view``)."""
 
     def __init__(self, observations: list):
         by_cam: dict[int, list] = {}

@@ -2,6 +2,8 @@
 boxes, split into objects (DBSCAN)."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from ..geometry import transform_points
@@ -123,7 +125,9 @@ def claim_shared_points(tracks: list[TrackCloud], apart: set) -> list[np.ndarray
                 half = np.maximum([(x2 - x1) / 2, (y2 - y1) / 2], 1e-6)
                 d = np.abs(uv - [(x1 + x2) / 2, (y1 + y2) / 2]) / half
                 rows.append(np.where(valid, d.max(axis=1), np.nan))
-            off.append(np.nanmedian(np.array(rows), axis=0) if rows else np.full(len(common), np.nan))
+            with warnings.catch_warnings():  # a point out of view in every shared frame: NaN, no owner
+                warnings.simplefilter("ignore", RuntimeWarning)
+                off.append(np.nanmedian(np.array(rows), axis=0) if rows else np.full(len(common), np.nan))
         oa, ob_ = off
         with np.errstate(invalid="ignore"):
             keep[i][ia[oa > ob_]] = False

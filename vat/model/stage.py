@@ -73,10 +73,9 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
 
 def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
     """Models (dicts, the inventory's rows before formatting) from the track clouds."""
-    apart = seen_apart(tracks)
     # the thesis' spheres (``kind: sphere``) take each track's points as they are
-    keep = (claim_shared_points(tracks, apart) if cfg.kind == "cuboid"
-            else [np.ones(len(t.xyz), bool) for t in tracks])
+    apart = seen_apart(tracks) if cfg.kind == "cuboid" else set()
+    keep = claim_shared_points(tracks, apart)
     own = [_own_points(t if k.all() else replace(t, xyz=t.xyz[k], point_ids=t.point_ids[k]), ground_z,
                        cfg.cuboid_min_points) for t, k in zip(tracks, keep)]
     cleaned = [xyz for xyz, _, _ in own]
