@@ -210,21 +210,28 @@ def test_a_long_side_in_view_decides_the_length_without_a_code():
     assert m["length_margin"] > 0.05 and m["end_face"] is None
 
 
-def test_the_height_needs_the_points_top_to_agree():
+def test_the_points_top_bears_out_the_height_one_way():
     costs = {"20ft": 0.58, "40ft": 0.58, "20ft_hc": 0.54, "40ft_hc": 0.54}  # the fit: high cube by 7 %
-    # the points end at 2.55 m: below a standard roof, the fit's high cube is not borne out
+    # the points end at 2.55 m: a top rail not reconstructed says nothing against the fit
     d = decide_size(costs, top=2.55)
-    assert not d.height_known
+    assert d.height_known and d.size_class == "20ft_hc" and not d.length_known
+    # ... but a size-type code saying standard outweighs the fit that the points do not bear out
     d = decide_size(costs, code_class="40ft", top=2.55)
     assert d.size_class == "40ft" and d.source == "code" and not d.code_conflict
+    # ... while one saying high cube agrees with it
+    d = decide_size(costs, code_class="40ft_hc", top=2.55)
+    assert d.size_class == "40ft_hc" and not d.code_conflict
     # the points reach 2.88 m: high cube, decided, and a code saying standard does not overrule it
     d = decide_size(costs, code_class="40ft", top=2.88)
     assert d.height_known is True and d.size_class == "40ft_hc" and d.code_conflict
     # the fit says standard, the points end at the standard roof: standard
-    d = decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, top=2.60)
+    std = {"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}
+    d = decide_size(std, top=2.60)
     assert d.height_known and d.size_class == "20ft"
-    # ... but points high above it leave the height open
-    assert not decide_size({"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}, top=2.85).height_known
+    # ... but points above any standard roof leave the height open
+    assert not decide_size(std, top=2.85).height_known
+    # a fit within the flat share decides nothing, whatever the points' top
+    assert not decide_size({"20ft": 0.50, "40ft": 0.60, "20ft_hc": 0.51, "40ft_hc": 0.61}, top=2.88).height_known
 
 
 def _second_row(rng, near_cls, far_cls, route=np.arange(-8, 6, 0.6)):

@@ -76,12 +76,14 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
     ``MIN_HEIGHT_SHARE``).  The fit's cost can only say little against a taller box: a point
     on a wall lies on it whatever the box's height, and only points above the roof cost, so
     points' noise at the roof edge favours the taller box, and a track box drawn a little
-    high as well.  The points' top is the evidence the fit lacks: the roof edge (top rail,
-    corner castings) is where a wall's points end when it was seen.  So the height is
-    decided only where the fit and the points' top agree: high cube where the points reach
-    above ``ROOF_MIDWAY``, standard where they stay below it.  A roof edge never
-    reconstructed (points ending below the standard roof) leaves a fit for high cube
-    undecided: nothing says the wall ended there."""
+    high as well.  The points' top is evidence the fit lacks, but only one way: points
+    above ``ROOF_MIDWAY`` stand where no standard roof reaches, so they leave a fit for
+    standard undecided; points ending lower say little, since a wall's top rail is often
+    not reconstructed (on the ten randomised yards of ``tools/bench_generalise.py`` 5 of 11
+    high cubes that the fit decided end below it, none of them wrongly decided).  A fit for
+    high cube that the points do not bear out (their top below ``ROOF_MIDWAY``) therefore
+    stands where no size-type code was read, and gives way to a code that says standard
+    (``yard_rows``' A02, a 40 ft standard door end whose fit says high cube by 7 %)."""
     costs = {k: float(v) for k, v in class_costs.items() if k in SIZE_CLASSES}
     if not costs:
         raise ValueError("no size class was fitted")
@@ -92,14 +94,20 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
     m_hgt = _margin(costs, best, [k for k in costs if is_high_cube(k) != geo_hc])
     len_decided = m_len is not None and m_len > flat
     hgt_decided = m_hgt is not None and m_hgt > flat
-    if hgt_decided and top is not None and (top >= ROOF_MIDWAY) != geo_hc:
-        hgt_decided = False  # the points' top says the other height, or nothing
+    hgt_weak = False  # decided by the fit alone, the points not bearing it out
+    if hgt_decided and top is not None:
+        if not geo_hc and top >= ROOF_MIDWAY:
+            hgt_decided = False  # points above any standard roof
+        elif geo_hc and top < ROOF_MIDWAY:
+            hgt_weak = True
     if code_class not in SIZE_CLASSES:
         # a length left unknown is drawn as the shortest box of the height: every
         # container is at least that long behind the end face that was seen
         cls = best if len_decided else class_of("20ft", geo_hc)
         return SizeDecision(cls if cls in costs else best, "geometry", len_decided, hgt_decided, m_all, m_len, m_hgt)
     code_len, code_hc = length_of(code_class), is_high_cube(code_class)
+    if hgt_weak and not code_hc:
+        hgt_decided = False  # the code's standard against the fit's unsupported high cube
     conflict = (len_decided and code_len != geo_len) or (hgt_decided and code_hc != geo_hc)
     length = geo_len if len_decided else code_len
     high_cube = geo_hc if hgt_decided else code_hc
