@@ -309,3 +309,48 @@ def test_a_point_just_inside_a_seen_side_near_its_end_is_off_by_its_distance_to_
     assert d[2] == pytest.approx(1.5 + 1.219, abs=1e-3)
     # no camera beyond any wall: nothing the point could move to
     assert np.isinf(_to_seen_wall(xyz, np.zeros((1, 2)), np.zeros(2), 0.0, size)).all()
+
+
+
+def test_each_round_decides_every_model_among_the_others_as_the_round_found_them(monkeypatch):
+    """The decisions of a round do not see each other (they are tasks that may run at
+    once): in the first round every model is decided with the others' first boxes as
+    occluders, though each decision changes the space its model may fill; and the result
+    does not depend on the order of the models."""
+    from dataclasses import replace as dc_replace
+    from vat.model import size as size_mod
+    from vat.model.cuboid import fit_cuboid
+    rng = np.random.default_rng(6)
+    _, _, _, tracks = _second_row(rng, "40ft", "20ft")
+    groups = {k: [t for t in tracks if t.name.endswith(f":{k}")] for k in "01"}
+    fitted = []
+    for k, ts in groups.items():
+        xyz = np.concatenate([t.xyz for t in ts])
+        fitted.append((k, fit_cuboid(xyz, [o for t in ts for o in t.observations], 0.0), xyz))
+    first = [Occluder.of(f) for _, f, _ in fitted]
+    seen = []
+
+    def decide(pts, obs, code, fit, ground_z, avoid, occluders):
+        seen.append(list(occluders))
+        return fit, size_mod.SizeDecision(fit.size_class, "geometry", False, True, 0.0, 0.0, 0.1), True
+
+    def grown(fit, dec, obs):  # a length left unknown: the model may fill more than its box
+        o = Occluder.of(fit)
+        return dc_replace(o, size=(o.size[0] + 1.0, o.size[1], o.size[2]))
+    monkeypatch.setattr(size_mod, "decide_one", decide)
+    monkeypatch.setattr(size_mod, "_could_fill", grown)
+    monkeypatch.setattr(size_mod, "_may_hide", lambda *a: True)
+    size_mod.settle_sizes(fitted, lambda g: [o for t in groups[g] for o in t.observations], lambda g: None, 0.0)
+    assert seen[0] == [first[1]] and seen[1] == [first[0]]  # round 1: the first boxes, both
+    assert len(seen) > 2 and seen[2] != [first[1]]  # round 2: the grown ones
+    monkeypatch.undo()
+    a = _settled(fitted, groups)
+    b = _settled(fitted[::-1], groups)[::-1]
+    for (ga, fa, _, da), (gb, fb, _, db) in zip(a, b):
+        assert ga == gb and da == db
+        assert fa.size_class == fb.size_class and np.allclose(fa.centre, fb.centre) and fa.yaw == pytest.approx(fb.yaw)
+
+
+def _settled(fitted, groups):
+    from vat.model.size import settle_sizes
+    return settle_sizes(fitted, lambda g: [o for t in groups[g] for o in t.observations], lambda g: None, 0.0)

@@ -174,3 +174,15 @@ def test_simulate_renders_the_same_survey_on_two_workers_as_on_one(tmp_path):
     assert len(files) > 30
     for f in files:
         assert (tmp_path / "w1" / f).read_bytes() == (tmp_path / "w2" / f).read_bytes(), f
+
+
+def test_the_model_stage_on_two_workers_gives_the_models_of_one_process(two_workers):
+    """Track clouds, group fits and size decisions as tasks on two worker processes: the
+    same models as in this process, to the byte."""
+    from test_model_size import _second_row
+    from vat.config import ModelConfig
+    from vat.model import build_models
+    _, _, _, tracks = _second_row(np.random.default_rng(6), "40ft", "20ft")
+    here = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None)
+    there = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None, workers=two_workers)
+    assert len(here) == 2 and json.dumps(here) == json.dumps(there)

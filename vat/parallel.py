@@ -1,5 +1,5 @@
 """Parallel work through Dask (``dask.distributed``): the stages hand their independent
-pieces (cameras, image chunks, track pairs) to :class:`Workers`, which sends them as tasks
+pieces (cameras, image chunks, track pairs, track clouds, models) to :class:`Workers`, which sends them as tasks
 to a Dask cluster and gives the results back in the order the pieces were given, so the
 stage combines them exactly as a one-worker run would.
 

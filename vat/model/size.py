@@ -79,8 +79,9 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
     high as well.  The points' top is evidence the fit lacks, but only one way: points
     above ``ROOF_MIDWAY`` stand where no standard roof reaches, so they leave a fit for
     standard undecided; points ending lower say little, since a wall's top rail is often
-    not reconstructed (on the ten randomised yards of ``tools/bench_generalise.py`` 5 of 11
-    high cubes that the fit decided end below it, none of them wrongly decided).  A fit for
+    not reconstructed (on the ten randomised yards of ``tools/bench_generalise.py`` the fit
+    decided high cube for 9 containers, all of them high cubes, 5 with their points ending
+    below ``ROOF_MIDWAY``; docs/modelling.md).  A fit for
     high cube that the points do not bear out (their top below ``ROOF_MIDWAY``) therefore
     stands where no size-type code was read, and gives way to a code that says standard
     (``yard_rows``' A02, a 40 ft standard door end whose fit says high cube by 7 %)."""
@@ -161,9 +162,36 @@ def _may_hide(o: Occluder, fit: Cuboid, observations: list) -> bool:
     return bool(hidden_by(eyes, _fine_weights(corners) @ corners, [o]).any())
 
 
-def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, rounds: int = 3) -> list:
+def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit: Cuboid, ground_z: float,
+               avoid: list, occluders: list) -> tuple[Cuboid, SizeDecision, bool]:
+    """One model's size decision among the others (a task of ``settle_sizes``): every
+    class's fit with ``occluders`` (the other models' boxes as they may stand) and ``avoid``
+    (their footprints), decided by ``decide_size``; returns the model's fit (replaced by the
+    decided class's where that differs), the decision, and whether any class could be fitted
+    (if not, the model stays as it was and its code, if any, says the class)."""
+    res = fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True,
+                     seeds=[(fit.centre[:2], fit.yaw, fit.size_class)])
+    if res is None or not res.class_costs:
+        known = code_class == fit.size_class
+        return fit, SizeDecision(fit.size_class, "code" if known else "geometry", known, known, None, None, None,
+                                 code_class), False
+    top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
+    dec = decide_size(res.class_costs, code_class, top=top)
+    # The decided class's fit among the others (the earlier fit was a candidate) where
+    # it turns the box: a face that the fit without occluders took for a long side,
+    # since the track boxes did not show the rest hidden behind a neighbour, turns to
+    # an end here.  Of the same class and axes, the earlier fit stays: the occluded
+    # image is cut between edge samples 0.5 m apart, and on the thesis surveys it
+    # moved R1 (behind the car) from 0.02 m to 0.16 m off.
+    alt = res.alternatives[dec.size_class]
+    turned = abs(np.sin(alt.yaw - fit.yaw)) > np.sin(np.radians(45))
+    return (alt if (dec.size_class != fit.size_class or turned) else fit), dec, True
+
+
+def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, rounds: int = 3,
+                 workers=None) -> list:
     """The size class of every model ``(group, fit, points)`` in ``fitted``, decided from
-    every class's fit with the other models as occluders (``decide_size``); returns
+    every class's fit with the other models as occluders (``decide_one``); returns
     ``(group, fit, points, SizeDecision)``, the fit replaced by the decided class's where
     that differs.  ``observations_of(group)``: the group's track boxes;
     ``code_class_of(group)``: the class its size-type codes give (or None).
@@ -171,38 +199,30 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
     What a model hides depends on its own size: a door end between neighbours whose
     lengths are unknown may be hidden behind them as far as a 40 ft box reaches.  So the
     decisions are repeated (up to ``rounds`` times) with the models left undecided as the
-    biggest box they may be (``_could_fill``), for the models near one that changed."""
+    biggest box they may be (``_could_fill``), for the models near one that changed.  In
+    each round every model is decided among the others as the round found them, so no
+    model's decision depends on the order of the models, and the decisions of a round
+    are tasks on ``workers`` (:mod:`vat.parallel`; default here, in order)."""
+    from ..parallel import Workers
+    workers = workers or Workers.here()
     obs = [observations_of(g) for g, _, _ in fitted]
     codes = [code_class_of(g) for g, _, _ in fitted]
     occ = [Occluder.of(f) for _, f, _ in fitted]
+    footprints = [f.footprint() for _, f, _ in fitted]
     out: list = [None] * len(fitted)
     todo = set(range(len(fitted)))
     for _ in range(rounds):
+        ks = sorted(todo)
+        tasks = [(fitted[k][2], obs[k], codes[k], fitted[k][1], ground_z,
+                  [footprints[m] for m in range(len(fitted)) if m != k],
+                  [occ[m] for m in range(len(fitted)) if m != k]) for k in ks]
+        results = workers.map(decide_one, tasks, "model: size classes", unit="models", final=False)
         changed = []
-        for k in sorted(todo):
-            g, fit, pts = fitted[k]
-            others = [m for m in range(len(fitted)) if m != k]
-            res = fit_cuboid(pts, obs[k], ground_z, avoid=[fitted[m][1].footprint() for m in others],
-                             occluders=[occ[m] for m in others], per_class=True,
-                             seeds=[(fit.centre[:2], fit.yaw, fit.size_class)])
-            if res is None or not res.class_costs:
-                known = codes[k] == fit.size_class
-                dec = SizeDecision(fit.size_class, "code" if known else "geometry", known, known, None, None, None,
-                                   codes[k])
-                out[k] = (g, fit, pts, dec)
-                continue
-            top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
-            dec = decide_size(res.class_costs, codes[k], top=top)
-            # The decided class's fit among the others (the earlier fit was a candidate) where
-            # it turns the box: a face that the fit without occluders took for a long side,
-            # since the track boxes did not show the rest hidden behind a neighbour, turns to
-            # an end here.  Of the same class and axes, the earlier fit stays: the occluded
-            # image is cut between edge samples 0.5 m apart, and on the thesis surveys it
-            # moved R1 (behind the car) from 0.02 m to 0.16 m off.
-            alt = res.alternatives[dec.size_class]
-            turned = abs(np.sin(alt.yaw - fit.yaw)) > np.sin(np.radians(45))
-            new = alt if (dec.size_class != fit.size_class or turned) else fit
+        for k, (new, dec, refitted) in zip(ks, results):
+            g, _, pts = fitted[k]
             out[k] = (g, new, pts, dec)
+            if not refitted:
+                continue
             could = _could_fill(new, dec, obs[k])
             if could != occ[k]:
                 occ[k] = could

@@ -71,13 +71,42 @@ def attach_identities(workspace, tracks: list[TrackCloud]) -> None:
                 t.size_type_votes = dict(tr.get("size_type_votes") or {})
 
 
-def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print) -> list[dict]:
-    """Models (dicts, the inventory's rows before formatting) from the track clouds."""
+def track_task(t: TrackCloud, keep: np.ndarray, ground_z: float, min_points: int, fit: bool):
+    """One task of the model stage: a track's own points (those ``keep`` leaves it, cleaned
+    and split into objects: ``_own_points``) and, with ``fit``, the cuboid fitted to its
+    object where that has ``min_points`` (else None)."""
+    own = _own_points(t if keep.all() else replace(t, xyz=t.xyz[keep], point_ids=t.point_ids[keep]), ground_z,
+                      min_points)
+    parts = own[1]
+    ok = fit and parts and len(parts[0]) >= min_points
+    return own, (fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
+
+
+def group_task(xyz: np.ndarray, observations: list, ground_z: float, size_class: str | None, min_points: int,
+               max_residual: float, avoid=None):
+    """One group's cuboid from its tracks' objects together (a task of the model stage):
+    ``(fit, xyz)``, or ``(None, None)`` where too few points or no container explains them."""
+    if len(xyz) < min_points:
+        return None, None  # a few stray points that no container explains
+    fit = fit_cuboid(xyz, observations, ground_z, size_class=size_class, avoid=avoid)
+    if fit is None or fit.residual_m > max_residual:
+        return None, None
+    return fit, xyz
+
+
+def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, log=print, workers=None) -> list[dict]:
+    """Models (dicts, the inventory's rows before formatting) from the track clouds.  The
+    independent pieces (each track's points and fit, each group's fit, each model's size
+    decision in a round) are tasks on ``workers`` (:mod:`vat.parallel`; default here, in
+    order), combined in the same order whoever ran them."""
+    from ..parallel import Workers
+    workers = workers or Workers.here(log)
     # the thesis' spheres (``kind: sphere``) take each track's points as they are
     apart = seen_apart(tracks) if cfg.kind == "cuboid" else set()
     keep = claim_shared_points(tracks, apart)
-    own = [_own_points(t if k.all() else replace(t, xyz=t.xyz[k], point_ids=t.point_ids[k]), ground_z,
-                       cfg.cuboid_min_points) for t, k in zip(tracks, keep)]
+    per_track = workers.map(track_task, [(t, k, ground_z, cfg.cuboid_min_points, cfg.kind == "cuboid")
+                                         for t, k in zip(tracks, keep)], "model: track clouds", unit="tracks")
+    own = [o for o, _ in per_track]
     cleaned = [xyz for xyz, _, _ in own]
     if cfg.kind == "sphere":
         clouds = []
@@ -90,11 +119,9 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
         return out
     if cfg.kind != "cuboid":
         raise VatError("model.kind", f"{cfg.kind!r} is not 'cuboid' or 'sphere'")
-    fits, mains = [], []
-    for t, (xyz, parts, _) in zip(tracks, own):
-        mains.append(parts[0] if parts else xyz[:0])  # the track's object (DBSCAN's largest)
-        ok = parts and len(parts[0]) >= cfg.cuboid_min_points
-        fits.append(fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
+    # the track's object (DBSCAN's largest) and its fit
+    mains = [parts[0] if parts else xyz[:0] for xyz, parts, _ in own]
+    fits = [f for _, f in per_track]
     groups = group_tracks(tracks, fits, cleaned, apart=apart)
     # An object found only at a sparse cloud's own spacing (``sparse_eps``) is weak
     # evidence: a far face, or a few stray points that a wider neighbourhood joins.  It is
@@ -103,18 +130,16 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     groups = [g for g in groups if any(dense[i] for i in g)
               or len({tracks[i].name.split(":")[0] for i in g if own[i][1]}) >= 2]
 
-    def fit_group(g, avoid=None):
+    def group_args(g, avoid=None):
         # the tracks' objects together; not split again, since a container's face seen
         # from afar is sparse and DBSCAN would cut it into pieces
-        xyz = np.concatenate([mains[i] for i in g])
-        if len(xyz) < cfg.cuboid_min_points:
-            return None, None  # a few stray points that no container explains
-        fit = fit_cuboid(xyz, [o for i in g for o in tracks[i].observations], ground_z,
-                         size_class=_size_hint([tracks[i] for i in g]), avoid=avoid)
-        if fit is None or fit.residual_m > cfg.cuboid_max_residual:
-            return None, None
-        return fit, xyz
-    fitted = [(g, *fit_group(g)) for g in groups]
+        return (np.concatenate([mains[i] for i in g]), [o for i in g for o in tracks[i].observations], ground_z,
+                _size_hint([tracks[i] for i in g]), cfg.cuboid_min_points, cfg.cuboid_max_residual, avoid)
+
+    def fit_group(g, avoid=None):
+        return group_task(*group_args(g, avoid))
+    fitted = [(g, *r) for g, r in zip(groups, workers.map(group_task, [group_args(g) for g in groups],
+                                                          "model: groups", unit="groups"))]
     fitted = [f for f in fitted if f[1] is not None]
     fitted = _absorb_supported(fitted, tracks, fit_group, apart)
     fitted = _separate(_drop_non_containers(fitted, tracks, ground_z, clouds=cleaned), fit_group)
@@ -122,7 +147,8 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     def observations(g):
         return [o for i in g for o in tracks[i].observations]
     # the size class from every class's fit among the other models, the codes as evidence
-    decided = settle_sizes(fitted, observations, lambda g: _size_hint([tracks[i] for i in g]), ground_z)
+    decided = settle_sizes(fitted, observations, lambda g: _size_hint([tracks[i] for i in g]), ground_z,
+                           workers=workers)
     models = []
     for g, fit, _, dec in decided:
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points,
@@ -164,15 +190,16 @@ def _model_dict(tracks, centre, fit, yaw, size_class, n_points, radius=None, siz
     return d
 
 
-def model_workspace(workspace, cfg: ModelConfig | None = None, log=print, tracks_dir=None) -> list[dict]:
-    """The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``."""
+def model_workspace(workspace, cfg: ModelConfig | None = None, log=print, tracks_dir=None, workers=None) -> list[dict]:
+    """The model stage: ``clouds/`` (+ tracks, survey, identities) -> ``models.json``.
+    ``workers``: where its tasks run (:mod:`vat.parallel`; default here, in order)."""
     from ..survey import load_survey
     cfg = cfg or ModelConfig()
     ws = Path(workspace)
     survey = load_survey(ws, check_images=False)
     tracks = load_track_clouds(ws, survey, tracks_dir)
     attach_identities(ws, tracks)
-    models = build_models(tracks, _ground_z(survey), cfg, log=log)
+    models = build_models(tracks, _ground_z(survey), cfg, log=log, workers=workers)
     for i, m in enumerate(models):
         m["id"] = f"V{i + 1:03d}"
     write_json(Workspace(ws).models, {"kind": cfg.kind, "containers": models})
