@@ -111,3 +111,43 @@ def test_a_mark_counts_only_with_its_centre_in_the_track_box():
     assert not _centre_in_box([[305, 150], [330, 150], [330, 180], [305, 180]], box)  # in the margin
     assert _centre_in_box([120, 110, 200, 130], box)  # a code's box
     assert not _centre_in_box([60, 110, 95, 130], box)
+
+
+def _small_tags(n=6, px=12.0, tag=0.167):
+    """Rendered tag36h11 tags spanning about ``px`` pixels, each with its true corners."""
+    import cv2
+    from test_tags import render_tag
+    from vat.tags import tag_object_points
+    K = np.array([[800.0, 0, 120], [0, 800.0, 120], [0, 0, 1]])
+    out = []
+    for seed in range(n):
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.array([0.3, 0.2, 0.0]))[0]
+        T[:3, 3] = [0.01 * seed, -0.02, 800 * tag / px]
+        img = cv2.GaussianBlur(render_tag(K, T, tag, (240, 240), marker_id=10), (0, 0), 0.5)
+        rvec = cv2.Rodrigues(T[:3, :3])[0]
+        corners = cv2.projectPoints(tag_object_points(tag), rvec, T[:3, 3], K, None)[0].reshape(-1, 2)
+        out.append((cv2.cvtColor(img, cv2.COLOR_GRAY2BGR), corners))
+    return out
+
+
+def test_a_box_too_small_for_its_tag_is_searched_at_twice_its_size(monkeypatch):
+    """A box 208 px tall: a 0.167 m tag on it spans about 12 px, under two pixels for each of
+    tag36h11's eight cells, so the crop is searched at twice its size; there the tags are
+    found that the crop itself misses, with their corners in the image's own pixels."""
+    from vat import identify
+    from vat.config import IdentifyConfig
+    cfg = IdentifyConfig()
+    box = (16.0, 16.0, 224.0, 224.0)
+    assert identify.tag_search_scale(box, cfg.tag_size, cfg.family) == 2
+    assert identify.tag_search_scale((0, 0, 400, 400), cfg.tag_size, cfg.family) == 1
+    scenes = _small_tags()
+    found = []
+    for img, truth in scenes:
+        tags = identify.tags_in_box(img, box, cfg)
+        found.append(len(tags))
+        for t, corners in tags:
+            assert t["id"] == 10 and np.abs(corners - truth).max() < 0.5
+    monkeypatch.setattr(identify, "MIN_TAG_PX_PER_CELL", 0.0)  # the crop at its own size
+    native = [len(identify.tags_in_box(img, box, cfg)) for img, _ in scenes]
+    assert sum(found) == len(scenes) and sum(native) < sum(found)

@@ -12,7 +12,8 @@ out: ``WORKSPACE/tags.json``: per track the tag ID by vote over its frames, and 
 
 Only tags inside a track's (slightly enlarged) box count, as in the thesis.  Tags are
 searched on the raw fisheye crop: corners and pose then use the exact lens model, and the
-crop costs no undistortion.
+crop costs no undistortion.  A box so small that its tag would span under two pixels a cell
+is searched at twice its size (``tag_search_scale``).
 """
 from __future__ import annotations
 
@@ -39,6 +40,25 @@ TAG_IMAGES_PER_TASK = 12
 """Images per tag-search task (about 35 ms an image: a task of a few hundred ms)."""
 OCR_IMAGES_PER_TASK = 2
 """Images per OCR task (about half a second a box: small tasks share the round evenly)."""
+
+
+TAG_CELLS = {"tag36h11": 8, "tag25h9": 7, "tag16h5": 6, "tagCircle21h7": 5, "tagCircle49h12": 5,
+             "tagCustom48h12": 6, "tagStandard41h12": 5, "tagStandard52h13": 6}
+"""Cells across a tag's outer black (or, for the reversed-border families, white) square,
+which ``tag_size`` measures: the AprilTag families' ``width_at_border``."""
+MIN_TAG_PX_PER_CELL = 2.0
+"""A box crop is searched at twice its size where the tag it may hold would span fewer
+than this many pixels per cell: a binary pattern needs two samples a cell to be read
+(Nyquist), and AprilTag's quad fit finds a tag's edges in the upsampled crop where it
+misses them at one pixel a cell."""
+
+
+def tag_search_scale(box, tag_size: float, family: str) -> int:
+    """1 or 2: the scale a track box's crop is searched at.  The tag's expected size is the
+    box height scaled by the tag over the tallest container (a high cube, 2.896 m: the box
+    of a standard one makes the tag look smaller than it is, never larger)."""
+    px = (box[3] - box[1]) * tag_size / SIZE_CLASSES["20ft_hc"][2]
+    return 2 if px < MIN_TAG_PX_PER_CELL * TAG_CELLS.get(family, 8) else 1
 
 
 CODE_MARK_SHARE = 0.100 / SIZE_CLASSES["20ft"][2]
@@ -88,11 +108,34 @@ def read_codes_chunk(workspace: str, images: list, margin: float) -> list:
     return out
 
 
+def tags_in_box(img: np.ndarray, box, cfg: IdentifyConfig) -> list | None:
+    """The tags found in one track box's crop (enlarged by ``cfg.box_margin``, searched at
+    ``tag_search_scale``) whose centre lies in the box itself: ``[(tag dict, corners (4, 2)
+    in the image's pixels)]``, or None where the crop is too small to search."""
+    import cv2
+
+    from .tags import detect_tags
+    h, w = img.shape[:2]
+    x0, y0, x1, y1 = _crop_box(box, cfg.box_margin, w, h)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    crop = img[y0:y1, x0:x1]
+    k = tag_search_scale(box, cfg.tag_size, cfg.family)
+    if k > 1:  # pixel centres stay consistent: (j + 0.5) / k - 0.5
+        crop = cv2.resize(crop, None, fx=k, fy=k, interpolation=cv2.INTER_CUBIC)
+    out = []
+    for t in detect_tags(crop, cfg.family):
+        corners = (t["corners"] + 0.5) / k - 0.5 + [x0, y0]
+        if _centre_in_box(corners, box):  # the margin is for a tag cut by the box edge, not a neighbour's
+            out.append((t, corners))
+    return out
+
+
 def search_tags_chunk(workspace: str, images: list, cfg: IdentifyConfig) -> list:
     """One task: the AprilTag search in the track boxes of ``images``
     ``[(frame, camera, [(track, box)])]``; returns the tag detections (dicts as in
     ``tags.json``) in image then box order, and the number of boxes searched."""
-    from .tags import detect_tags, tag_pose
+    from .tags import tag_pose
     survey = task_survey(workspace)
     frames = {f.index: f for f in survey.frames}
     detections, n_crops = [], 0
@@ -100,17 +143,12 @@ def search_tags_chunk(workspace: str, images: list, cfg: IdentifyConfig) -> list
         f = frames[fi]
         rc = survey.cameras[cam]
         img = read_image(survey, f, cam)
-        h, w = img.shape[:2]
         for name, box in boxes:
-            x0, y0, x1, y1 = _crop_box(box, cfg.box_margin, w, h)
-            if x1 - x0 < 8 or y1 - y0 < 8:
+            found = tags_in_box(img, box, cfg)
+            if found is None:
                 continue
-            crop = img[y0:y1, x0:x1]
             n_crops += 1
-            for t in detect_tags(crop, cfg.family):
-                corners = t["corners"] + [x0, y0]
-                if not _centre_in_box(corners, box):
-                    continue  # the margin is for a tag cut by the box edge, not a neighbour's
+            for t, corners in found:
                 try:
                     T_camera_tag, err = tag_pose(corners, rc.camera.K, rc.camera.D, cfg.tag_size, fisheye=True)
                 except ValueError:
