@@ -42,10 +42,6 @@ OCR_IMAGES_PER_TASK = 2
 """Images per OCR task (about half a second a box: small tasks share the round evenly)."""
 
 
-TAG_CELLS = {"tag36h11": 8, "tag25h9": 7, "tag16h5": 6, "tagCircle21h7": 5, "tagCircle49h12": 5,
-             "tagCustom48h12": 6, "tagStandard41h12": 5, "tagStandard52h13": 6}
-"""Cells across a tag's outer black (or, for the reversed-border families, white) square,
-which ``tag_size`` measures: the AprilTag families' ``width_at_border``."""
 MIN_TAG_PX_PER_CELL = 2.0
 """A box crop is searched at twice its size where the tag it may hold would span fewer
 than this many pixels per cell: a binary pattern needs two samples a cell to be read
@@ -56,9 +52,11 @@ misses them at one pixel a cell."""
 def tag_search_scale(box, tag_size: float, family: str) -> int:
     """1 or 2: the scale a track box's crop is searched at.  The tag's expected size is the
     box height scaled by the tag over the tallest container (a high cube, 2.896 m: the box
-    of a standard one makes the tag look smaller than it is, never larger)."""
+    of a standard one makes the tag look smaller than it is, never larger), against the
+    family's cells (``vat.tags.tag_cells``)."""
+    from .tags import tag_cells
     px = (box[3] - box[1]) * tag_size / SIZE_CLASSES["20ft_hc"][2]
-    return 2 if px < MIN_TAG_PX_PER_CELL * TAG_CELLS.get(family, 8) else 1
+    return 2 if px < MIN_TAG_PX_PER_CELL * tag_cells(family) else 1
 
 
 CODE_MARK_SHARE = 0.100 / SIZE_CLASSES["20ft"][2]

@@ -40,9 +40,12 @@ AUTO_BACKEND = "apriltag"
 """What ``backend="auto"`` means (measured, see docs/identification.md)."""
 
 
-# Families each backend reads.  cv2.aruco only has the classic AprilTag families.
-_APRILTAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
-                      "tagCustom48h12", "tagStandard41h12", "tagStandard52h13")
+# Families each backend reads, AprilTag's with their cells across the square that the tag
+# size measures (the outer black one; the white one for the reversed-border families):
+# the families' ``width_at_border``.  cv2.aruco only has the classic AprilTag families.
+_APRILTAG_CELLS = {"tag36h11": 8, "tag25h9": 7, "tag16h5": 6, "tagCircle21h7": 5, "tagCircle49h12": 5,
+                   "tagCustom48h12": 6, "tagStandard41h12": 5, "tagStandard52h13": 6}
+_APRILTAG_FAMILIES = tuple(_APRILTAG_CELLS)
 _ARUCO_DICTS = {
     "tag36h11": cv2.aruco.DICT_APRILTAG_36h11,
     "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
@@ -130,6 +133,14 @@ def resolve_backend(backend: str, family: str) -> str:
     if family not in known:
         raise VatError("family", f"tag family {family!r} is not read by the {backend} backend (known: {', '.join(known)})")
     return backend
+
+
+def tag_cells(family: str) -> int:
+    """Cells across the square of a ``family`` tag that its size measures (tag36h11: 8, its
+    6 x 6 data bits and the black border); VatError for a family vat does not read."""
+    if family not in _APRILTAG_CELLS:
+        raise VatError("family", f"unknown tag family {family!r} (known: {', '.join(_APRILTAG_CELLS)})")
+    return _APRILTAG_CELLS[family]
 
 
 def _detector(backend: str, family: str):

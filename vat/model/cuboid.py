@@ -92,13 +92,19 @@ def _box_frame(xy, centre_xy, yaw):
     return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
 
 
+def _nearest_wall_is_end(u, v, L, W) -> np.ndarray:
+    """Per point (box frame ``u``, ``v``), whether its nearest wall is an end (+-u), not a
+    side (+-v)."""
+    return (np.abs(u) - L / 2) > (np.abs(v) - W / 2)
+
+
 def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     """Points on a wall of the box that faces away from every camera (``eye_xy``, (K, 2):
     where the track was seen from): the box would hide them.  This is what tells a box
     standing behind a seen face from one standing in front of it, on the cameras' side."""
     L, W, _ = size
     (u, v), (eu, ev) = _box_frame(xyz, centre_xy, yaw), _box_frame(eye_xy, centre_xy, yaw)
-    on_u = (np.abs(u) - L / 2) > (np.abs(v) - W / 2)  # nearest wall: an end (+-u) or a side (+-v)
+    on_u = _nearest_wall_is_end(u, v, L, W)
     # the wall at +u faces away from every camera when all of them stand at smaller u than
     # the point (and so on for -u, +-v)
     away_u = ((u > 0) & (u > eu.max())) | ((u < 0) & (u < eu.min()))
@@ -373,7 +379,7 @@ def end_face(xyz: np.ndarray, centre_xy, yaw: float, size) -> tuple | None:
     where it is an end wall of the box at ``centre_xy``, ``yaw`` (``size``); else None."""
     L, W, _ = size
     u, v = _box_frame(xyz, centre_xy, yaw)
-    on_u = (np.abs(u) - L / 2) > (np.abs(v) - W / 2)
+    on_u = _nearest_wall_is_end(u, v, L, W)
     counts = [int(np.sum(~on_u & (v < 0))), int(np.sum(on_u & (u > 0))), int(np.sum(~on_u & (v > 0))),
               int(np.sum(on_u & (u < 0)))]
     k = int(np.argmax(counts))
