@@ -186,3 +186,26 @@ def test_the_model_stage_on_two_workers_gives_the_models_of_one_process(two_work
     here = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None)
     there = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None, workers=two_workers)
     assert len(here) == 2 and json.dumps(here) == json.dumps(there)
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith("VmRSS")) / 1024
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the resident size from /proc (Linux)")
+def test_memory_a_stage_freed_goes_back_to_the_system():
+    """Many small blocks freed below one still held stay resident in the heap until
+    ``release_memory`` hands them back (what a worker keeps of a stage's OCR otherwise)."""
+    import ctypes.util
+    from vat.parallel import release_memory
+    if not ctypes.util.find_library("c") or not hasattr(ctypes.CDLL(ctypes.util.find_library("c")), "malloc_trim"):
+        pytest.skip("not glibc: no malloc_trim")
+    blocks = [bytearray(b"x" * 2048) for _ in range(60_000)]  # ~120 MB of heap blocks (above pymalloc's 512 bytes)
+    kept = blocks[-1]
+    del blocks
+    before = _rss_mb()
+    release_memory()
+    after = _rss_mb()
+    assert len(kept) == 2048
+    assert before - after > 60, (before, after)

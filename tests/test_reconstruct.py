@@ -277,3 +277,38 @@ def test_ba_refine_through_reconstruct_and_bad_value(tiny_noisy, tmp_path):
                     log=lambda m: None)
     assert s["ba"]["refine"] == ["focal", "positions"] and s["config"]["ba_refine"] == "focal,positions"
     assert s["num_points3D"] > 200 and s["mean_reprojection_error"] <= 1.0
+
+
+def test_a_matching_task_reads_its_views_features_from_disk_and_matches_as_in_memory(tiny, tmp_path):
+    """The matching tasks are sent views without descriptors, keypoints or rays (a task's
+    arguments pass through the run's Dask scheduler); they read them from the features
+    tasks' files and find the matches the in-memory views give."""
+    import copy
+    import pickle
+    from vat.reconstruct import DEFAULTS
+    from vat.reconstruct.features import extract_features, load_descriptors
+    from vat.reconstruct.matching import intra_track_pairs, match_pair
+    from vat.reconstruct.rig import build_rig_reconstruction
+    from vat.reconstruct.stage import _images_with_boxes, _track_views, _views_for, load_tracks, match_chunk
+    ws = tiny[0]
+    quiet = lambda *a: None  # noqa: E731
+    cfg, opts = ReconstructConfig(), dict(DEFAULTS)
+    survey = load_survey(ws)
+    _, image_ids, _ = build_rig_reconstruction(survey, opts["ref_sensor"])
+    images = _images_with_boxes(survey, load_tracks(survey, ws / "truth" / "mot"), image_ids, quiet)
+    extract_features(images, survey, opts, ws, tmp_path, quiet)
+    pairs = intra_track_pairs(images, _track_views(images), cfg, opts)[:24]
+    views = _views_for(images, pairs)
+    assert views and all(v.xy is None and v.rays is None and v.desc is None for v in views.values())
+    held = sum(images[li].xy.nbytes + images[li].rays.nbytes for li in views)
+    assert len(pickle.dumps(views)) < held / 2  # the keypoints stay out of the task
+    got = match_chunk(str(ws), pairs, views, cfg, opts)
+
+    def in_memory(li):
+        im = copy.copy(images[li])
+        im.desc = np.asarray(load_descriptors(im.desc_file))
+        return im
+    want = [match_pair(in_memory(a), images[a].members[ka], in_memory(b), images[b].members[kb], survey, cfg, opts)
+            for a, b, ka, kb in pairs]
+    assert sum(len(m) for m in want) > 100
+    assert all(np.array_equal(g, w) for g, w in zip(got, want))

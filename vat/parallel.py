@@ -58,12 +58,29 @@ def _single_threaded():
     cv2.setNumThreads(1)
 
 
+def release_memory() -> None:
+    """Hand the heap's free memory back to the system (glibc's ``malloc_trim``; nothing
+    elsewhere).  What a stage freed (an OCR engine, its largest crops' buffers) otherwise
+    stays resident in the process through the stages that follow; Dask's documentation
+    ("memory not released back to the OS") calls the same function."""
+    import ctypes
+    import ctypes.util
+    name = ctypes.util.find_library("c")
+    if not name:
+        return
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def _forget():
     import gc
     _CACHE.clear()
     from . import codes
     codes.forget_engine()
     gc.collect()
+    release_memory()
 
 
 def _run_task(fn, args):

@@ -14,7 +14,7 @@ import importlib.util
 import time
 
 from .config import Config
-from .parallel import workers_for
+from .parallel import release_memory, workers_for
 from .survey import load_survey
 from .workspace import (IMPORTED_STAGES, PIPELINE, STAGE_BY_NAME, STAGES, Stage, clear_stamp, locked,  # noqa: F401 (STAGES: for tools)
                         read_stamp, stage_stamp, why_stale, workspace, write_stamp)
@@ -105,6 +105,7 @@ def _run(ws, survey, cfg: Config, log, workers=None) -> dict:
         _call(stage, fn, ws.root, cfg, log, workers=workers)
         if workers is not None:
             workers.forget()
+        release_memory()
         write_stamp(ws, stamp)
         report[name] = "ran"
         log(f"run: {name} done in {time.time() - t0:.1f} s")

@@ -27,7 +27,7 @@ class ImageData:
     cfw: np.ndarray = None          # 4x4 cam_from_world
     area: float = 1.0               # image width * height, pixels
     rgb: np.ndarray = None          # (N, 3) uint8 colour at each keypoint (bilinear)
-    desc_file: str = None           # where ``desc`` waits on disk for the matching tasks (.npy)
+    desc_file: str = None           # where ``desc`` (and ``xy``, ``rays``) wait on disk for the matching tasks
     owners: dict = None             # feature index -> tracks holding it (see ``owners``)
 
 
@@ -118,9 +118,10 @@ def _colours_at(bgr: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def features_chunk(workspace: str, items: list, opts: dict, desc_dir: str) -> list:
     """One task: :func:`image_features` of ``items`` [(path, camera name, boxes, frame,
-    image id)]; each image's descriptors go to ``desc_dir/<image id>.npy`` (read back by the
-    matching tasks, so neither this process nor the stage's holds them); returns per image
-    (xy, members, rays, rgb, descriptor file)."""
+    image id)]; each image's descriptors go to ``desc_dir/<image id>.npy``, its keypoints and
+    rays beside them (:func:`feature_file`; read back by the matching tasks, so neither this
+    process nor the stage's holds the descriptors, and no matching task is sent the
+    keypoints); returns per image (xy, members, rays, rgb, descriptor file)."""
     import cv2
 
     from ..parallel import task_survey
@@ -132,14 +133,28 @@ def features_chunk(workspace: str, items: list, opts: dict, desc_dir: str) -> li
                                                       f"frame {fi}, camera {cam}")
         f = str(Path(desc_dir) / f"{image_id}.npy")
         np.save(f, desc)
+        np.save(feature_file(f, "xy"), xy)
+        np.save(feature_file(f, "rays"), rays)
         out.append((xy, members, rays, rgb, f))
     return out
+
+
+def feature_file(desc_file: str, what: str) -> str:
+    """Where :func:`features_chunk` wrote an image's keypoints (``what`` "xy") or rays
+    ("rays"), beside its descriptors ``desc_file``."""
+    return str(Path(desc_file).with_suffix(f".{what}.npy"))
 
 
 def load_descriptors(path: str) -> np.ndarray:
     """An image's descriptors as written by :func:`features_chunk` (memory-mapped: a
     matching task reads only the rows of the tracks it matches)."""
     return np.load(path, mmap_mode="r")
+
+
+def load_keypoints(desc_file: str) -> tuple[np.ndarray, np.ndarray]:
+    """An image's keypoints and rays as written by :func:`features_chunk` beside its
+    descriptors ``desc_file`` (memory-mapped, as the descriptors)."""
+    return np.load(feature_file(desc_file, "xy"), mmap_mode="r"), np.load(feature_file(desc_file, "rays"), mmap_mode="r")
 
 
 IMAGES_PER_TASK = 8

@@ -19,7 +19,7 @@ from ..io import atomic_dir, write_cloud_ply, write_json
 from ..parallel import Workers, chunks, task_survey
 from ..survey import Survey, load_survey
 from .bundle import bundle_adjust, resolve_ba_refine
-from .features import ImageData, extract_features, load_descriptors
+from .features import ImageData, extract_features, load_descriptors, load_keypoints
 from .matching import _cross_track_pairs, intra_track_pairs, match_pair
 from .occluders import _filter_occluders, _point_tracks
 from .rig import build_rig_reconstruction
@@ -181,22 +181,25 @@ PAIRS_PER_TASK = 64
 
 def match_chunk(workspace: str, pairs: list, views: dict, cfg, opts: dict) -> list:
     """One task: :func:`match_pair` for ``pairs`` [(image a, image b, track a, track b)];
-    ``views`` holds those images without descriptors, read here from their files; returns
-    the (M, 2) match arrays in order."""
+    ``views`` holds those images without descriptors, keypoints and rays, read here from
+    their files; returns the (M, 2) match arrays in order."""
     survey = task_survey(workspace)
-    loaded = {}  # this task's own copies: the views it was given stay as they came (no descriptors)
+    loaded = {}  # this task's own copies: the views it was given stay as they came
     for li, v in views.items():
         w = copy.copy(v)
         if w.desc is None:
             w.desc = load_descriptors(v.desc_file)
+        if w.xy is None:
+            w.xy, w.rays = load_keypoints(v.desc_file)
         loaded[li] = w
     return [match_pair(loaded[a], loaded[a].members[ka], loaded[b], loaded[b].members[kb], survey, cfg, opts)
             for a, b, ka, kb in pairs]
 
 
 def _views_for(images, pairs) -> dict:
-    """The views a matching task needs, without descriptors (the task reads them from
-    their files), with only those tracks' members."""
+    """The views a matching task needs, without descriptors, keypoints and rays where
+    they are on disk (the task reads them from their files: a task's arguments pass
+    through this process's Dask scheduler), with only those tracks' members."""
     need = defaultdict(set)
     for a, b, ka, kb in pairs:
         need[a].add(ka)
@@ -205,7 +208,9 @@ def _views_for(images, pairs) -> dict:
     for li, keys in need.items():
         im = images[li]
         v = ImageData(im.image_id, im.frame_index, im.cam, im.path)
-        v.xy, v.rays, v.cfw, v.area, v.desc, v.desc_file = im.xy, im.rays, im.cfw, im.area, im.desc, im.desc_file
+        v.cfw, v.area, v.desc, v.desc_file = im.cfw, im.area, im.desc, im.desc_file
+        if im.desc_file is None:  # features set here, not read from files
+            v.xy, v.rays = im.xy, im.rays
         v.members = {k: im.members[k] for k in keys}
         out[li] = v
     return out
