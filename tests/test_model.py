@@ -505,3 +505,19 @@ def test_a_box_reaching_out_of_view_is_clipped_at_the_image_edge():
     assert seen[2] == cam.width and seen[0] > cam.cx
     ob = Observation(cam, np.eye(4), seen, np.zeros(3))
     assert _BoxViews([ob]).cost(corners) < 1e-9  # its image, clipped at the edge: not an unseen view
+
+
+def test_the_model_stage_says_why_groups_of_tracks_made_no_model():
+    rng = np.random.default_rng(8)
+    good = track(rng, "c1:1", (5.0, 5.8), 0.0, "20ft", "c1")
+    few = TrackCloud("c3:9", rng.uniform([19.8, -7.2, 1.0], [20.2, -6.8, 1.4], (12, 3)), np.arange(12), [])
+    low = TrackCloud("c3:4", rng.uniform([30, -8, 0.3], [36, -7.95, 1.1], (400, 3)), np.arange(100, 500), [])
+    logs = []
+    models = build_models([good, few, low], 0.0, ModelConfig(), log=logs.append)
+    assert len(models) == 1 and models[0]["tracks"] == ["c1:1"]
+    line = next(m for m in logs if "groups of tracks" in m)
+    assert line == ("model: 3 groups of tracks -> 1 models; no model of their own: 1 with under 20 points, "
+                    "1 no container (lower than one, or unplaced beside a placed one)"), line
+    logs.clear()
+    build_models([good], 0.0, ModelConfig(), log=logs.append)
+    assert "model: 1 groups of tracks -> 1 models" in logs

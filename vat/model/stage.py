@@ -127,8 +127,10 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     # evidence: a far face, or a few stray points that a wider neighbourhood joins.  It is
     # a container only where a second camera saw it too.
     dense = [bool(parts) and not sparse for _, parts, sparse in own]
+    n_groups = len(groups)
     groups = [g for g in groups if any(dense[i] for i in g)
               or len({tracks[i].name.split(":")[0] for i in g if own[i][1]}) >= 2]
+    fates = {"with only sparse points from one camera": n_groups - len(groups)}  # why groups made no model
 
     def group_args(g, avoid=None):
         # the tracks' objects together; not split again, since a container's face seen
@@ -138,11 +140,22 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
 
     def fit_group(g, avoid=None):
         return group_task(*group_args(g, avoid))
-    fitted = [(g, *r) for g, r in zip(groups, workers.map(group_task, [group_args(g) for g in groups],
-                                                          "model: groups", unit="groups"))]
+    args = [group_args(g) for g in groups]
+    fitted = [(g, *r) for g, r in zip(groups, workers.map(group_task, args, "model: groups", unit="groups"))]
+    few, none_fit = f"with under {cfg.cuboid_min_points} points", f"that no cuboid fits within {cfg.cuboid_max_residual:g} m"
+    fates[few] = sum(1 for a in args if len(a[0]) < cfg.cuboid_min_points)
+    fates[none_fit] = sum(1 for f in fitted if f[1] is None) - fates[few]
     fitted = [f for f in fitted if f[1] is not None]
+    n_fitted = len(fitted)
     fitted = _absorb_supported(fitted, tracks, fit_group, apart)
-    fitted = _separate(_drop_non_containers(fitted, tracks, ground_z, clouds=cleaned), fit_group)
+    fates["part of a bigger model"] = n_fitted - len(fitted)
+    n_fitted = len(fitted)
+    fitted = _drop_non_containers(fitted, tracks, ground_z, clouds=cleaned)
+    fates["no container (lower than one, or unplaced beside a placed one)"] = n_fitted - len(fitted)
+    fitted = _separate(fitted, fit_group)
+    left = [f"{n} {why}" for why, n in fates.items() if n]
+    log(f"model: {n_groups} groups of tracks -> {len(fitted)} models"
+        + (f"; no model of their own: {', '.join(left)}" if left else ""))
 
     def observations(g):
         return [o for i in g for o in tracks[i].observations]
