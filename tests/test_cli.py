@@ -90,3 +90,13 @@ def test_vat_error_survives_a_worker_process():
 def _raise_vat_error():
     from vat.errors import VatError
     raise VatError("frame 3", "no image")
+
+
+def test_every_stage_with_tasks_takes_the_cluster_options():
+    """The stages whose work runs as Dask tasks all take --workers and --scheduler (the
+    model stage's tasks came later than its command line)."""
+    from vat.cli import build_parser
+    parser = build_parser()
+    for stage in ("run", "detect", "track", "identify", "reconstruct", "model"):
+        args = parser.parse_args([stage, "ws", "--workers", "1", "--scheduler", "tcp://127.0.0.1:8786"])
+        assert args.dask_workers == 1 and args.scheduler == "tcp://127.0.0.1:8786", stage

@@ -316,7 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "truth/mot for the ground-truth tracks)")
     s.set_defaults(func=cmd_reconstruct)
 
-    s = sub.add_parser("model", parents=[common], help="stage 6: clean the clouds, fit and merge container models")
+    s = sub.add_parser("model", parents=[common, par], help="stage 6: clean the clouds, fit and merge container models")
     s.add_argument("workspace")
     s.add_argument("--kind", choices=["cuboid", "sphere"], help="cuboid (default) or the thesis' sphere")
     s.add_argument("--tracks", metavar="DIR", help="the tracks the clouds came from (default WORKSPACE/tracks)")
