@@ -312,3 +312,16 @@ def test_a_matching_task_reads_its_views_features_from_disk_and_matches_as_in_me
             for a, b, ka, kb in pairs]
     assert sum(len(m) for m in want) > 100
     assert all(np.array_equal(g, w) for g, w in zip(got, want))
+
+
+def test_the_bundle_adjustment_line_gives_the_error_of_the_points_kept(tiny):
+    """The error the bundle adjustment reports is that of the points within
+    ``max_error_px`` (a few diverged points, dropped next, would make the plain mean
+    meaningless), with how many lie beyond."""
+    import re
+    _, summary, logs = tiny
+    line = next(m for m in logs if m.startswith("reconstruct: bundle adjustment (") and "mean reprojection" in m)
+    m = re.search(r"points within 3 px ([0-9.]+) -> ([0-9.]+)(?: -> ([0-9.]+))? px; (\d+) points beyond it", line)
+    assert m, line
+    kept = [float(v) for v in m.groups()[:3] if v is not None]
+    assert all(0 < v < 1.0 for v in kept) and int(m.group(4)) == summary["ba"]["points_over_max_error"]

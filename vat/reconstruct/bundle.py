@@ -111,6 +111,7 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
     free = parse_ba_refine(refine)
     rec.update_point_3d_errors()
     before = rec.compute_mean_reprojection_error()
+    good_before, _ = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
 
     def options(sel):
         o = pycolmap.BundleAdjustmentOptions()
@@ -153,10 +154,11 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
     s = pycolmap.create_default_bundle_adjuster(options(set()), c, rec).solve()
     rec.update_point_3d_errors()
     after = mid = rec.compute_mean_reprojection_error()
+    good_mid, bad_mid = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
     out = {"refine": sorted(free) or ["points"], "mean_error_before": float(before),
            "mean_error_structure_only": float(mid), "termination": str(getattr(s, "termination_type", ""))}
     if free:
-        errs_mid = [p.error for p in rec.points3D.values()]
+        n_mid = rec.num_points3D()
         snap = _ba_snapshot(rec)
         c, n_free_frames = config(free)
         o = options(free)
@@ -181,12 +183,11 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
                    median_position_change_m=float(np.median(moved)), max_position_change_m=float(moved.max()))
         # judged on the points that survive the max_error filter (one diverging point
         # dominates the plain mean) and on how many do not
-        good_mid, bad_mid = _robust_error(errs_mid, opts["max_error_px"])
         good_after, bad_after = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
         out.update(robust_error_structure_only=good_mid, robust_error_refined=good_after,
                    points_over_max_error_refined=bad_after)
         ok = bool(np.isfinite(good_after) and good_after <= good_mid * 1.2 + 1e-9
-                  and bad_after <= bad_mid + max(5, 0.01 * len(errs_mid)))
+                  and bad_after <= bad_mid + max(5, 0.01 * n_mid))
         ok &= out["max_rotation_change_deg"] <= opts["ba_max_rotation_change_deg"]
         ok &= out["max_position_change_m"] <= opts["ba_max_position_change_m"]
         if free & {"focal", "extra"}:
@@ -202,12 +203,13 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
             after = rec.compute_mean_reprojection_error()
         out["accepted"] = bool(ok)
     rec.update_point_3d_errors()
-    errs = np.array([p.error for p in rec.points3D.values()])
-    n_bad = int(np.sum(~(errs <= opts["max_error_px"])))
+    good_end, n_bad = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
     what = "structure only" if not free else "points + " + ",".join(sorted(free))
-    log(f"reconstruct: bundle adjustment ({what}, Cauchy {opts['ba_loss_scale_px']:g} px): "
-        f"mean reprojection error {before:.3f} -> {mid:.4g}" + (f" -> {after:.4g}" if free else "") +
-        f" px ({n_bad} points over {opts['max_error_px']:g} px; "
-        f"{np.mean(errs[errs <= opts['max_error_px']]) if n_bad < len(errs) else float('nan'):.3f} px without them)")
+    # the means over the points within max_error: a few diverged points (left for the
+    # filter that follows) would otherwise make the plain mean say nothing
+    log(f"reconstruct: bundle adjustment ({what}, Cauchy {opts['ba_loss_scale_px']:g} px): mean reprojection "
+        f"error of the points within {opts['max_error_px']:g} px {good_before:.3f} -> {good_mid:.3f}"
+        + (f" -> {good_end:.3f}" if free else "") + f" px; {n_bad} points beyond it (dropped next), "
+        f"mean over all {before:.3f} -> {after:.4g} px")
     out.update(mean_error_after=float(after), points_over_max_error=n_bad)
     return out
