@@ -132,10 +132,13 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
               or len({tracks[i].name.split(":")[0] for i in g if own[i][1]}) >= 2]
     fates = {"with only sparse points from one camera": n_groups - len(groups)}  # why groups made no model
 
+    def observations(g):
+        return [o for i in g for o in tracks[i].observations]
+
     def group_args(g, avoid=None):
         # the tracks' objects together; not split again, since a container's face seen
         # from afar is sparse and DBSCAN would cut it into pieces
-        return (np.concatenate([mains[i] for i in g]), [o for i in g for o in tracks[i].observations], ground_z,
+        return (np.concatenate([mains[i] for i in g]), observations(g), ground_z,
                 _size_hint([tracks[i] for i in g]), cfg.cuboid_min_points, cfg.cuboid_max_residual, avoid)
 
     def fit_group(g, avoid=None):
@@ -157,8 +160,6 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     log(f"model: {n_groups} groups of tracks -> {len(fitted)} models"
         + (f"; no model of their own: {', '.join(left)}" if left else ""))
 
-    def observations(g):
-        return [o for i in g for o in tracks[i].observations]
     # the size class from every class's fit among the other models, the codes as evidence
     decided = settle_sizes(fitted, observations, lambda g: _size_hint([tracks[i] for i in g]), ground_z,
                            workers=workers)

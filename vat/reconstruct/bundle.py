@@ -109,9 +109,12 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
     if rec.num_points3D() == 0:
         return {"skipped": True}
     free = parse_ba_refine(refine)
+
+    def robust():  # (mean error of the points within max_error, points beyond) as rec now stands
+        return _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
     rec.update_point_3d_errors()
     before = rec.compute_mean_reprojection_error()
-    good_before, _ = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
+    good_before, _ = robust()
 
     def options(sel):
         o = pycolmap.BundleAdjustmentOptions()
@@ -154,7 +157,7 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
     s = pycolmap.create_default_bundle_adjuster(options(set()), c, rec).solve()
     rec.update_point_3d_errors()
     after = mid = rec.compute_mean_reprojection_error()
-    good_mid, bad_mid = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
+    good_mid, bad_mid = robust()
     out = {"refine": sorted(free) or ["points"], "mean_error_before": float(before),
            "mean_error_structure_only": float(mid), "termination": str(getattr(s, "termination_type", ""))}
     if free:
@@ -183,7 +186,7 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
                    median_position_change_m=float(np.median(moved)), max_position_change_m=float(moved.max()))
         # judged on the points that survive the max_error filter (one diverging point
         # dominates the plain mean) and on how many do not
-        good_after, bad_after = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
+        good_after, bad_after = robust()
         out.update(robust_error_structure_only=good_mid, robust_error_refined=good_after,
                    points_over_max_error_refined=bad_after)
         ok = bool(np.isfinite(good_after) and good_after <= good_mid * 1.2 + 1e-9
@@ -203,7 +206,7 @@ def bundle_adjust(rec, opts, log=print, refine="points", prior_sigma_m=0.05) -> 
             after = rec.compute_mean_reprojection_error()
         out["accepted"] = bool(ok)
     rec.update_point_3d_errors()
-    good_end, n_bad = _robust_error([p.error for p in rec.points3D.values()], opts["max_error_px"])
+    good_end, n_bad = robust()
     what = "structure only" if not free else "points + " + ",".join(sorted(free))
     # the means over the points within max_error: a few diverged points (left for the
     # filter that follows) would otherwise make the plain mean say nothing
