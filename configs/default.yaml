@@ -77,6 +77,12 @@ reconstruct:
   # still finds keypoints at the image's own resolution (docs/reconstruction.md measures
   # points and their accuracy against it).
   crop_scale: 1.0
+  # SIFT's contrast threshold (OpenCV's ``contrastThreshold``, which it divides by its 3
+  # scales per octave): OpenCV's own 0.04. COLMAP's SiftExtraction default is 0.02 in these
+  # units (``peak_threshold`` 0.02 / 3): about twice the keypoints on a faint (overcast, far
+  # or low-resolution) face, and more points on clutter too (docs/reconstruction.md measures
+  # both).
+  sift_contrast_threshold: 0.04
   # Strongest SIFT keypoints kept per crop (COLMAP's SiftExtraction default is 8192 per
   # whole image; a crop is a fraction of one).
   max_features: 4000

@@ -325,3 +325,28 @@ def test_the_bundle_adjustment_line_gives_the_error_of_the_points_kept(tiny):
     assert m, line
     kept = [float(v) for v in m.groups()[:3] if v is not None]
     assert all(0 < v < 1.0 for v in kept) and int(m.group(4)) == summary["ba"]["points_over_max_error"]
+
+
+def test_sift_contrast_threshold_reaches_the_detector_and_colmaps_finds_more_on_a_faint_face(tiny, tmp_path):
+    """The option reaches the detector: on a view whose contrast is flattened (as overcast
+    or distance does), COLMAP's threshold (its per-scale peak threshold times OpenCV's 3
+    scales per octave) keeps more keypoints than OpenCV's own, the default."""
+    import cv2
+    import pycolmap
+    from vat.reconstruct import DEFAULTS
+    from vat.reconstruct.features import image_features
+    colmap = pycolmap.SiftExtractionOptions()
+    colmaps = colmap.peak_threshold * colmap.octave_resolution
+    assert ReconstructConfig().sift_contrast_threshold == 0.04 and colmaps == pytest.approx(0.02)
+    ws = tiny[0]
+    survey = load_survey(ws)
+    frame, cam = survey.frames[len(survey.frames) // 2], next(iter(survey.cameras))
+    img = cv2.imread(str(survey.image_path(frame, cam))).astype(np.float32)
+    faint = tmp_path / "faint.png"
+    cv2.imwrite(str(faint), np.clip(128 + (img - 128) * 0.4, 0, 255).astype(np.uint8))
+    h, w = img.shape[:2]
+    box = {("c", 1): np.array([0.0, 0.0, w - 1.0, h - 1.0])}
+    n = {t: len(image_features(faint, box, survey.cameras[cam].camera, {**DEFAULTS, "sift_contrast_threshold": t})[0])
+         for t in (0.04, colmaps)}
+    assert n[0.04] > 0
+    assert n[colmaps] > 1.3 * n[0.04], n

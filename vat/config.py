@@ -102,6 +102,12 @@ class ReconstructConfig:
     side, a quarter of the pixels; OpenCV's SIFT doubles its input for the first octave, so
     0.5 still finds keypoints at the image's own resolution (docs/reconstruction.md
     measures points and their accuracy against it)."""
+    sift_contrast_threshold: float = 0.04
+    """SIFT's contrast threshold (OpenCV's ``contrastThreshold``, which it divides by its 3
+    scales per octave): OpenCV's own 0.04. COLMAP's SiftExtraction default is 0.02 in these
+    units (``peak_threshold`` 0.02 / 3): about twice the keypoints on a faint (overcast, far
+    or low-resolution) face, and more points on clutter too (docs/reconstruction.md
+    measures both)."""
     max_features: int = 4000
     """Strongest SIFT keypoints kept per crop (COLMAP's SiftExtraction default is 8192 per
     whole image; a crop is a fraction of one)."""

@@ -60,12 +60,19 @@ def _merge_rects(rects):
     return rects
 
 
+def sift_detector(opts: dict):
+    """OpenCV's SIFT with the stage's keypoint budget and contrast threshold."""
+    import cv2
+    return cv2.SIFT_create(nfeatures=int(opts["max_features"]),
+                           contrastThreshold=float(opts["sift_contrast_threshold"]))
+
+
 def image_features(path, boxes: dict, camera, opts: dict, sift=None, where: str = ""):
     """SIFT (RootSIFT descriptors) on the crops of one image's enlarged track boxes;
     returns (xy (N, 2), desc (N, 128) float32, members {track: feature indices}, rays (N, 3),
     rgb (N, 3) uint8: the colour at each keypoint, for the points' colours)."""
     import cv2
-    sift = sift or cv2.SIFT_create(nfeatures=int(opts["max_features"]))
+    sift = sift or sift_detector(opts)
     colour = read_image(path, cv2.IMREAD_COLOR, where=where)
     gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
     H, W = gray.shape
@@ -122,11 +129,9 @@ def features_chunk(workspace: str, items: list, opts: dict, desc_dir: str) -> li
     rays beside them (:func:`feature_file`; read back by the matching tasks, so neither this
     process nor the stage's holds the descriptors, and no matching task is sent the
     keypoints); returns per image (xy, members, rays, rgb, descriptor file)."""
-    import cv2
-
     from ..parallel import task_survey
     survey = task_survey(workspace)
-    sift = cv2.SIFT_create(nfeatures=int(opts["max_features"]))
+    sift = sift_detector(opts)
     out = []
     for path, cam, boxes, fi, image_id in items:
         xy, desc, members, rays, rgb = image_features(path, boxes, survey.cameras[cam].camera, opts, sift,
