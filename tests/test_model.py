@@ -521,3 +521,44 @@ def test_the_model_stage_says_why_groups_of_tracks_made_no_model():
     logs.clear()
     build_models([good], 0.0, ModelConfig(), log=logs.append)
     assert "model: 1 groups of tracks -> 1 models" in logs
+
+
+def test_a_model_absorbed_brings_only_its_points_on_the_bigger_container():
+    """A small model most of whose points stand on a bigger one is part of it; its other
+    points (a neighbour's door end across a tight row's gap, taken in by its enlarged track
+    boxes) do not join the refit.  One absorbed by overlapping footprints alone brings all
+    of its points."""
+    from vat.model import Cuboid
+    from vat.model.merge import _absorb_supported
+    rng = np.random.default_rng(5)
+    L, W, H = SIZE_CLASSES["40ft"]
+
+    def cuboid(centre, yaw, cls, n):
+        return Cuboid(np.array([*centre, 1.3]), yaw, cls, SIZE_CLASSES[cls], 0.0, 1.0, 0.02, 0.1, n)
+    # a 40 ft container's door end at x = 4, facing the lane (x < 4): y in [-1.22, 1.22]
+    big = cuboid((4.0 + L / 2, 0.0), 0.0, "40ft", 300)
+    pts_big = np.c_[np.full(300, 4.0), rng.uniform(-1.1, 1.1, 300), rng.uniform(0.2, 2.5, 300)]
+    # a small track's points: 30 on that door end, 20 on the neighbour's, 0.3 m beyond the gap
+    on = np.c_[np.full(30, 4.0), rng.uniform(0.2, 1.1, 30), rng.uniform(0.2, 2.5, 30)]
+    off = np.c_[np.full(20, 4.0), rng.uniform(1.6, 3.0, 20), rng.uniform(0.2, 2.5, 20)]
+    pts_small = np.concatenate([on, off])
+    small = cuboid((5.2, 1.5), np.pi / 2, "20ft", 50)  # a long side lying across both door ends
+    tracks = [TrackCloud("c1:1", pts_big, np.arange(300), []), TrackCloud("c1:2", pts_small, np.arange(300, 350), [])]
+    given = []
+
+    def fit_group(g, avoid=None, points=None):
+        xyz = np.concatenate([pts_big, pts_small]) if points is None else points
+        given.append(xyz)
+        return big, xyz
+    out = _absorb_supported([([0], big, pts_big), ([1], small, pts_small)], tracks, fit_group)
+    assert len(out) == 1 and sorted(out[0][0]) == [0, 1]
+    assert len(given) == 1 and len(given[0]) == 330
+    assert given[0][:, 1].max() < 1.22 + 0.10  # nothing of the neighbour's door end
+    # overlapping footprints alone (its points mostly off the bigger one): all its points
+    given.clear()
+    beside = cuboid((4.0 + L / 2, 0.3), 0.0, "40ft", 50)
+    far = np.c_[np.full(50, 4.0), rng.uniform(1.4, 2.8, 50), rng.uniform(0.2, 2.5, 50)]
+    tracks[1] = TrackCloud("c1:2", far, np.arange(300, 350), [])
+    pts_small = far
+    out = _absorb_supported([([0], big, pts_big), ([1], beside, far)], tracks, fit_group)
+    assert len(out) == 1 and len(given) == 1 and len(given[0]) == 350

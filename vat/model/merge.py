@@ -205,10 +205,16 @@ def _group_identity(tracks, g) -> list:
 def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10, support=0.5, interpenetrate=0.3):
     """A smaller model most of whose points lie on a bigger model (inside its footprint
     grown by ``margin``, less than a tight row's gap) is part of that container: a small
-    track's partial view fitted on its own lands beside the container it shows.  So is one
-    whose footprint overlaps the bigger one's by more than ``interpenetrate`` of its own
-    area: two containers on the ground cannot stand in one place (tight rows do not
-    overlap at all).  Not across different identities, nor between tracks ``seen_apart``."""
+    track's partial view fitted on its own lands beside the container it shows.  Of its
+    points, only those on the bigger container join it: the rest lie on a neighbour the
+    small model's tracks saw too (a door end's enlarged track box takes in the next door
+    end of a tight row, across the gap), and refitted with them a door end turned into a
+    long side lying across both.  A smaller model whose footprint overlaps the bigger
+    one's by more than ``interpenetrate`` of its own area is part of it too (two
+    containers on the ground cannot stand in one place; tight rows do not overlap at all),
+    with all its points.  ``fit_group(group, points=None)``: the group's fit and points
+    (from ``points`` where given).  Not across different identities, nor between tracks
+    ``seen_apart``."""
     changed = True
     while changed:
         changed = False
@@ -216,15 +222,16 @@ def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10,
         for a in range(len(fitted) - 1, 0, -1):
             g_small, fit_small, pts = fitted[a]
             for b in range(a):
-                g_big, fit_big, _ = fitted[b]
-                if (fit_big.contains_xy(pts[:, :2], margin).mean() < support
-                        and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate):
+                g_big, fit_big, pts_big = fitted[b]
+                on_big = fit_big.contains_xy(pts[:, :2], margin)
+                supported = on_big.mean() >= support
+                if not supported and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate:
                     continue
                 if (_identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big))
                         or _groups_apart(apart, g_small, g_big)):
                     continue
                 g = g_big + g_small
-                fit, p = fit_group(g)
+                fit, p = fit_group(g, points=np.concatenate([pts_big, pts[on_big]]) if supported else None)
                 if fit is None:
                     continue
                 fitted[b] = (g, fit, p)
