@@ -562,3 +562,24 @@ def test_a_model_absorbed_brings_only_its_points_on_the_bigger_container():
     pts_small = far
     out = _absorb_supported([([0], big, pts_big), ([1], beside, far)], tracks, fit_group)
     assert len(out) == 1 and len(given) == 1 and len(given[0]) == 350
+
+
+def test_sparse_tracks_that_read_one_tag_are_one_container():
+    """Three cameras' tracks of a door end far from the lane, 16 to 24 points each: none
+    fits alone, nor do their sparse points join them.  Each read the same tag in three
+    frames: together they are one container, modelled where it stands.  Without the
+    tag they make no model."""
+    rng = np.random.default_rng(12)
+    centre = (12.0, -9.0)
+    for tag in (7, None):
+        tracks = []
+        for name, cam in (("c3:1", "c3"), ("c2:2", "c2"), ("c4:3", "c4")):
+            t = track(rng, name, centre, 0.0, "20ft", cam, n=8, noise=0.03, outliers=0.0)
+            t.tag_id, t.tag_votes = tag, ({tag: 3} if tag is not None else {})
+            tracks.append(t)
+        models = build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None)
+        if tag is None:
+            assert models == []
+            continue
+        assert len(models) == 1 and models[0]["tag_id"] == 7 and models[0]["tracks"] == ["c2:2", "c3:1", "c4:3"]
+        assert np.linalg.norm(np.array(models[0]["center"][:2]) - centre) < 0.3

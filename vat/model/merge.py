@@ -79,8 +79,9 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     neighbours in a tight row do not overlap at all.  Shared 3D points alone are not
     enough, because a keypoint inside two overlapping track boxes belongs to both tracks
     whichever container it lies on.  A track too small to fit joins the container whose
-    footprint holds at least ``support`` of its points.  Tracks with different identities
-    (tag ID, ISO code) are never joined, nor two groups holding tracks ``seen_apart``."""
+    footprint holds at least ``support`` of its points; tracks left alone and unfitted that
+    carry one firm identity (tag ID, ISO code) are one container.  Tracks with different
+    identities are never joined, nor two groups holding tracks ``seen_apart``."""
     n = len(tracks)
     sets = UnionFind(n)
     ident = [[t.firm_tag, t.strong_code] for t in tracks]  # per set (at its root): its tag and code
@@ -117,6 +118,21 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
                 best, j = max(share)
                 if best >= support:
                     union(j, i)
+    # Tracks that neither a fit nor a fitted footprint joined to one, each too sparse to
+    # fit, are one container where they carry one firm identity: a door end far from the
+    # lane whose tag three cameras read, a dozen points each.  (A track with a fit is
+    # joined by geometry only: its points stand where its boxes took them in, a
+    # neighbour's face included, which the absorption below keeps out of a refit.)
+    with_fit = {sets.find(i) for i in fitted}
+    by_identity: dict = {}
+    for i, t in enumerate(tracks):
+        if sets.find(i) not in with_fit:
+            for kind, value in (("tag", t.firm_tag), ("code", t.strong_code)):
+                if value is not None:
+                    by_identity.setdefault((kind, str(value)), []).append(i)
+    for _, idx in sorted(by_identity.items()):
+        for j in idx[1:]:
+            union(idx[0], j)
     groups: dict[int, list[int]] = {}
     for i in range(n):
         groups.setdefault(sets.find(i), []).append(i)
