@@ -122,7 +122,7 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     # fit, are one container where they carry one firm identity: a door end far from the
     # lane whose tag three cameras read, a dozen points each.  (A track with a fit is
     # joined by geometry only: its points stand where its boxes took them in, a
-    # neighbour's face included, which the absorption below keeps out of a refit.)
+    # neighbour's face included, which ``_absorb_supported`` keeps out of a refit.)
     with_fit = {sets.find(i) for i in fitted}
     by_identity: dict = {}
     for i, t in enumerate(tracks):
