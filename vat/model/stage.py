@@ -135,15 +135,14 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     def observations(g):
         return [o for i in g for o in tracks[i].observations]
 
-    def group_args(g, avoid=None):
-        # the tracks' objects together; not split again, since a container's face seen
-        # from afar is sparse and DBSCAN would cut it into pieces
-        return (np.concatenate([mains[i] for i in g]), observations(g), ground_z,
+    def group_args(g, avoid=None, points=None):
+        # the tracks' objects together (or ``points`` where given); not split again, since
+        # a container's face seen from afar is sparse and DBSCAN would cut it into pieces
+        return (np.concatenate([mains[i] for i in g]) if points is None else points, observations(g), ground_z,
                 _size_hint([tracks[i] for i in g]), cfg.cuboid_min_points, cfg.cuboid_max_residual, avoid)
 
     def fit_group(g, avoid=None, points=None):
-        args = group_args(g, avoid)
-        return group_task(*(args if points is None else (points,) + args[1:]))
+        return group_task(*group_args(g, avoid, points))
     args = [group_args(g) for g in groups]
     fitted = [(g, *r) for g, r in zip(groups, workers.map(group_task, args, "model: groups", unit="groups"))]
     few, none_fit = f"with under {cfg.cuboid_min_points} points", f"that no cuboid fits within {cfg.cuboid_max_residual:g} m"

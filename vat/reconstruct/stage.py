@@ -26,8 +26,9 @@ from .rig import build_rig_reconstruction
 from ..workspace import Workspace, read_tracks
 from .triangulate import build_feature_tracks, triangulate
 
-OPTIONS = ("box_margin", "max_crop_side", "crop_scale", "max_features", "sift_contrast_threshold", "far_offsets", "cross_views", "cross_min_frac",
-           "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px", "ba_function_tolerance", "max_error_px", "max_depth_m",
+OPTIONS = ("box_margin", "max_crop_side", "crop_scale", "max_features", "sift_contrast_threshold", "far_offsets",
+           "cross_views", "cross_min_frac", "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px",
+           "ba_function_tolerance", "max_error_px", "max_depth_m",
            "occluder_filter", "occluder_rel_tol", "ba_min_frame_obs", "ba_min_camera_obs",
            "ba_max_rotation_change_deg", "ba_max_position_change_m", "ref_sensor")
 """The ReconstructConfig fields the steps read from the ``opts`` dict (beside the thesis'
