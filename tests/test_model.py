@@ -349,7 +349,7 @@ def test_a_chain_of_overlapping_fits_does_not_join_tracks_seen_apart():
     assert len(groups) == 2 and not any(0 in g and 2 in g for g in groups)
 
 
-def test_firm_identities_and_the_size_class_most_tracks_read():
+def test_firm_identities_and_the_size_class_most_frames_read():
     from vat.model.merge import _size_hint
     t = TrackCloud("c1:1", np.zeros((0, 3)), np.zeros(0, int), [], tag_id=24, tag_votes={24: 1})
     assert t.firm_tag is None  # one frame's tag can be a neighbour's, caught by a spanning box
@@ -359,10 +359,13 @@ def test_firm_identities_and_the_size_class_most_tracks_read():
 
     def reads(st, n):
         return TrackCloud("c1:3", np.zeros((0, 3)), np.zeros(0, int), [], size_type=st, size_type_votes={st: n})
-    assert reads("42G1", 1).firm_size_type is None and reads("42G1", 2).firm_size_type == "42G1"
+    assert _size_hint([reads("42G1", 1)]) is None and _size_hint([reads("42G1", 2)]) == "40ft"
+    # two cameras that read it once each: two frames, as one camera's two
+    assert _size_hint([reads("45G0", 1), reads("45G0", 1)]) == "40ft_hc"
     assert _size_hint([reads("45G1", 2), reads("45G1", 2), reads("42G1", 2)]) == "40ft_hc"  # the majority
     assert _size_hint([reads("45G1", 2), reads("42G1", 2)]) is None  # a tie fixes nothing
-    assert _size_hint([reads("22G1", 1), reads("42G1", 2)]) == "40ft"  # the firm read only
+    assert _size_hint([reads("22G1", 1), reads("42G1", 2)]) == "40ft"  # two frames of three
+    assert _size_hint([reads("22G1", 1), reads("42G1", 1)]) is None
 
 
 def test_a_model_lower_than_any_container_is_dropped(monkeypatch):

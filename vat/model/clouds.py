@@ -52,8 +52,3 @@ class TrackCloud:
             return self.tag_id
         return self.tag_id if self.tag_votes.get(self.tag_id, 0) >= FIRM_READS else None
 
-    @property
-    def firm_size_type(self) -> str | None:
-        """The size-type code, when read in at least two frames (as ``strong_code``): one
-        reading can come from a box that spans a neighbour."""
-        return self.size_type if self.size_type_votes.get(self.size_type, 0) >= FIRM_READS else None

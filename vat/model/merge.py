@@ -8,7 +8,7 @@ import numpy as np
 
 from ..geometry import convex_overlap_area, footprint
 from ..unionfind import UnionFind
-from .clouds import TrackCloud
+from .clouds import FIRM_READS, TrackCloud
 from .cuboid import AVOID_WEIGHT, FLAT_SHARE, GROUP_REACH_M, OVERLAP_REACH_M, REFIT_REACH_M, Cuboid, fit_cuboid, interpenetration
 
 MAX_REFIT_RISE = 1.0  # a refit that worsens its own fit by more than the cost's whole scale found no other place
@@ -199,16 +199,24 @@ def _placed_class(f, tracks, ground_z):
 
 
 def _size_hint(tracks) -> str | None:
-    """The size class that more than half of the tracks' size-type codes give (None when
-    none was read or no class holds a majority).  One track whose box spans a neighbour
-    can read the neighbour's code; it must not unfix the class the others agree on."""
+    """The size class of the tracks' size-type codes: the class read in ``FIRM_READS``
+    frames or more over all the tracks, and in more than half of the frames that read any
+    (None otherwise).  A container's cameras read its code in frames of their own, so two
+    cameras that read the same size type once each are two readings, as one camera's two
+    are; one reading alone can come from a box that spans a neighbour, and one track whose
+    boxes spanned a neighbour for a while must not unfix the class the others agree on."""
     from collections import Counter
     from ..codes import size_class_of  # lazily: vat.codes loads OpenCV
-    votes = Counter(c for c in (size_class_of(t.firm_size_type) for t in tracks if t.firm_size_type) if c is not None)
+    votes = Counter()
+    for t in tracks:
+        for st, n in (t.size_type_votes or {}).items():
+            cls = size_class_of(st)
+            if cls is not None:
+                votes[cls] += int(n)
     if not votes:
         return None
     cls, n = votes.most_common(1)[0]
-    return cls if 2 * n > sum(votes.values()) else None
+    return cls if n >= FIRM_READS and 2 * n > sum(votes.values()) else None
 
 
 def _group_identity(tracks, g) -> list:
