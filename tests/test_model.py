@@ -349,6 +349,42 @@ def test_a_chain_of_overlapping_fits_does_not_join_tracks_seen_apart():
     assert len(groups) == 2 and not any(0 in g and 2 in g for g in groups)
 
 
+def test_a_fit_to_a_few_points_on_a_corner_is_open_in_its_orientation():
+    """Points on part of an end and part of a side fit a box lying either way; points
+    along a whole side and an end fit one way only."""
+    rng = np.random.default_rng(4)
+    L, W, H = SIZE_CLASSES["20ft"]
+
+    def wall(x0, y0, x1, y1, n):
+        a = rng.uniform(0, 1, n)
+        return np.c_[x0 + (x1 - x0) * a, y0 + (y1 - y0) * a, rng.uniform(0.3, H - 0.2, n)] + rng.normal(0, 0.02, (n, 3))
+    corner = np.r_[wall(L / 2, -W / 2, L / 2, -W / 2 + 1.0, 14), wall(L / 2 - 0.9, -W / 2, L / 2, -W / 2, 12)]
+    whole = np.r_[wall(-L / 2, -W / 2, L / 2, -W / 2, 200), wall(L / 2, -W / 2, L / 2, W / 2, 80)]
+    open_fit = fit_cuboid(corner, [], 0.0, size_class="20ft", turned=True)
+    sure_fit = fit_cuboid(whole, [], 0.0, size_class="20ft", turned=True)
+    assert open_fit.turned_cost is not None and open_fit.orientation_open
+    assert sure_fit.turned_cost > 2 * sure_fit.cost and not sure_fit.orientation_open
+    assert fit_cuboid(corner, [], 0.0, size_class="20ft").turned_cost is None  # only when asked
+
+
+def test_a_track_fit_open_in_its_orientation_joins_the_sure_fit_its_points_lie_on():
+    """A few points on a container's corner fitted as a box lying across it: the track
+    joins the container whose sure fit holds its points, not the container its own
+    footprint reaches, and a sparse track on that doubtful footprint alone is not joined."""
+    from vat.model import Cuboid, group_tracks
+    size = SIZE_CLASSES["20ft"]
+    sure = Cuboid(np.array([0.0, 0, 1.3]), 0.0, "20ft", size, 0.0, 0.5, 0.01, 0.1, 500, turned_cost=3.0)
+    lying = Cuboid(np.array([4.2, 2.5, 1.3]), np.pi / 2, "20ft", size, 0.0, 0.9, 0.01, 0.1, 25, turned_cost=0.91)
+    rng = np.random.default_rng(2)
+    on_corner = np.c_[rng.uniform(2.5, 3.0, 25), rng.uniform(-1.2, 1.2, 25), rng.uniform(0.3, 2.4, 25)]
+    beside = np.c_[rng.uniform(4.5, 5.2, 12), rng.uniform(3.0, 5.0, 12), rng.uniform(0.3, 2.4, 12)]
+    tracks = [TrackCloud(f"c1:{k}", np.zeros((0, 3)), np.zeros(0, int), []) for k in range(3)]
+    clouds = [rng.uniform(-3, 3, (100, 3)) * [1, 0.4, 0.4] + [0, 0, 1.3], on_corner, beside]
+    assert sorted(map(sorted, group_tracks(tracks, [sure, lying, None], clouds))) == [[0, 1], [2]]
+    lying.turned_cost = 1.5  # sure of its axes: a container of its own, and the sparse track's
+    assert sorted(map(sorted, group_tracks(tracks, [sure, lying, None], clouds))) == [[0], [1, 2]]
+
+
 def test_firm_identities_and_the_size_class_most_frames_read():
     from vat.model.merge import _size_hint
     t = TrackCloud("c1:1", np.zeros((0, 3)), np.zeros(0, int), [], tag_id=24, tag_votes={24: 1})

@@ -401,6 +401,16 @@ class Cuboid:
     # (with the ``avoid`` term), from which vat.model.size decides the class
     alternatives: dict | None = None
     class_costs: dict | None = None
+    # with ``fit_cuboid(turned=True)``: the cost of the best fit whose long axis lies across
+    # this one's (any class), refined as this one was
+    turned_cost: float | None = None
+
+    @property
+    def orientation_open(self) -> bool:
+        """Whether the fit turned by a right angle explains the evidence as well (its cost
+        within ``FLAT_SHARE``): a few points on one corner, part of an end and part of a
+        side, say little of which face is which."""
+        return self.turned_cost is not None and self.turned_cost <= self.cost * (1 + FLAT_SHARE) + 1e-9
 
     @property
     def reported_uncertainty_m(self) -> float:
@@ -436,7 +446,7 @@ def interpenetration(fp: np.ndarray, others: list) -> float:
 
 def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0,
                size_class: str | None = None, avoid: list | None = None, occluders: list | None = None,
-               per_class: bool = False, seeds: list | None = None) -> Cuboid | None:
+               per_class: bool = False, seeds: list | None = None, turned: bool = False) -> Cuboid | None:
     """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
 
     Candidates (size class x the two axis assignments x face positions) are ranked by the
@@ -450,6 +460,8 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     refined, not only the winner's, and ``Cuboid.alternatives`` holds the best fit of each
     (what ``vat.model.size`` decides the class from).  ``seeds``: (centre_xy, yaw, size
     class) of earlier fits, candidates too (a refit is then never worse than they are).
+    With ``turned`` the best candidate whose axis lies across the winner's is refined too,
+    its cost kept as ``Cuboid.turned_cost`` (``Cuboid.orientation_open``).
     ``Cuboid.cost`` is the fit's cost without the ``avoid`` term."""
     if len(xyz) < 6:
         return None
@@ -564,7 +576,12 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
 
     if not per_class:
         _, centre, yaw, cls = min(shortlist, key=lambda t: t[0])
-        return refine(centre, yaw, cls)[1]
+        fit = refine(centre, yaw, cls)[1]
+        across = [t for t in shortlist if abs(np.sin(t[2] - yaw)) > np.sin(np.radians(45))]
+        if turned and across:
+            _, c2, y2, k2 = min(across, key=lambda t: t[0])
+            fit.turned_cost = refine(c2, y2, k2)[1].cost
+        return fit
     refined = {}
     for cls in classes:
         _, centre, yaw, _ = min((t for t in shortlist if t[3] == cls), key=lambda t: t[0])

@@ -79,8 +79,10 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     neighbours in a tight row do not overlap at all.  Shared 3D points alone are not
     enough, because a keypoint inside two overlapping track boxes belongs to both tracks
     whichever container it lies on.  A track too small to fit joins the container whose
-    footprint holds at least ``support`` of its points; tracks left alone and unfitted that
-    carry one firm identity (tag ID, ISO code) are one container.  Tracks with different
+    footprint holds at least ``support`` of its points, and so does a track whose fit is
+    open in its orientation (``Cuboid.orientation_open``) where a fit sure of its axes
+    holds them; tracks left alone and unfitted that carry one firm identity (tag ID, ISO
+    code) are one container.  Tracks with different
     identities are never joined, nor two groups holding tracks ``seen_apart``."""
     n = len(tracks)
     sets = UnionFind(n)
@@ -99,6 +101,20 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
         ident[root], members[root] = joined, both
 
     fitted = [i for i in range(n) if fits[i] is not None]
+    # A track fit that, turned by a right angle, explains its evidence as well
+    # (``Cuboid.orientation_open``: its few points on one corner of a container) says
+    # little of where that container's footprint lies; where its points lie on the
+    # footprint of a fit that is sure of its axes, it joins that one as a track too sparse
+    # to fit would, instead of by its own footprint.
+    led = {}  # such a track -> the sure fit it joins
+    sure = [j for j in fitted if not fits[j].orientation_open]
+    for i in fitted:
+        if clouds is not None and sure and fits[i].orientation_open and len(clouds[i]):
+            best, j = max((float(fits[j].contains_xy(clouds[i][:, :2], margin=SUPPORT_MARGIN_M).mean()), j)
+                          for j in sure)
+            if best >= support:
+                led[i] = j
+    fitted = [i for i in fitted if i not in led]
     pairs = []
     for a, i in enumerate(fitted):
         for j in fitted[a + 1:]:
@@ -109,6 +125,8 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
                 pairs.append((iou, i, j))
     for _, i, j in sorted(pairs, reverse=True):
         union(i, j)
+    for i, j in sorted(led.items()):
+        union(j, i)
     if clouds is not None:
         for i in range(n):
             if fits[i] is not None or not len(clouds[i]):

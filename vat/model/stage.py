@@ -79,7 +79,7 @@ def track_task(t: TrackCloud, keep: np.ndarray, ground_z: float, min_points: int
                       min_points)
     parts = own[1]
     ok = fit and parts and len(parts[0]) >= min_points
-    return own, (fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t])) if ok else None)
+    return own, (fit_cuboid(parts[0], t.observations, ground_z, size_class=_size_hint([t]), turned=True) if ok else None)
 
 
 def group_task(xyz: np.ndarray, observations: list, ground_z: float, size_class: str | None, min_points: int,
