@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from vat.config import ModelConfig
-from vat.geometry import box_corners, heading_error_deg, transform_points
+from vat.geometry import box_corners, footprint, heading_error_deg, transform_points
 from vat.iso6346 import SIZE_CLASSES
-from vat.model import build_models
+from vat.model import build_models, fit_cuboid
 from vat.model.cuboid import _BoxViews, Occluder, _edge_weights, hidden_by
 from vat.model.size import decide_size
 
@@ -292,7 +292,9 @@ def test_a_second_row_container_behind_a_longer_one_has_an_unknown_length():
         if t.name.endswith(":1"):
             t.size_type, t.size_type_votes = "22G1", {"22G1": 3}
     m = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][1])[1]
-    assert m["length"] == "20ft" and m["size_source"] == "code"
+    # (the code's 20 ft fit turns parallel to the near container, where the geometry
+    # rules out a 40 ft box too: the code is then confirmed, "both")
+    assert m["length"] == "20ft" and m["size_source"] in ("code", "both")
     assert np.hypot(m["center"][0] - far[0], m["center"][1] - far[1]) < 0.2
 
 
@@ -330,7 +332,7 @@ def test_each_round_decides_every_model_among_the_others_as_the_round_found_them
     first = [Occluder.of(f) for _, f, _ in fitted]
     seen = []
 
-    def decide(pts, obs, code, fit, ground_z, avoid, occluders):
+    def decide(pts, obs, code, fit, ground_z, avoid, occluders, yaws=()):
         seen.append(list(occluders))
         return fit, size_mod.SizeDecision(fit.size_class, "geometry", False, True, 0.0, 0.0, 0.1), True
 
@@ -354,3 +356,39 @@ def test_each_round_decides_every_model_among_the_others_as_the_round_found_them
 def _settled(fitted, groups):
     from vat.model.size import settle_sizes
     return settle_sizes(fitted, lambda g: [o for t in groups[g] for o in t.observations], lambda g: None, 0.0)
+
+
+def test_each_class_is_fitted_at_the_neighbours_heading_too():
+    """A 40 ft door end between 40 ft neighbours, its points on patches that fix no
+    heading, fitted 3 degrees turned from them: the turned 40 ft box reaches into their
+    footprints and loses the length to the 20 ft box by far; fitted at their heading too,
+    the 40 ft box stands between them and explains the evidence best, so the geometry,
+    deciding only what it decides at both headings, leaves the length open."""
+    from vat.model.size import decide_one
+    rng = np.random.default_rng(5)
+    xs, tracks = _door_row(rng, ["40ft", "40ft", "40ft"])
+    t = tracks[1]
+    patch = np.c_[xs[1] - 0.4 + rng.uniform(0, 0.16, 60), np.full(60, 4.0),
+                  np.r_[rng.uniform(1.05, 1.25, 40), rng.uniform(2.3, 2.5, 20)]]
+    pts = patch + rng.normal(0, 0.01, patch.shape)
+    turned = np.pi / 2 + np.radians(3.0)
+    fit = fit_cuboid(pts, t.observations, 0.0, yaw=turned)
+    assert heading_error_deg(fit.yaw, turned) < 0.01
+    L, W, H = SIZE_CLASSES["40ft"]
+    nb = [Occluder((x, 4.0 + L / 2), np.pi / 2, (L, W, H), 0.0) for x in (xs[0], xs[2])]
+    avoid = [footprint(o.centre_xy, L, W, o.yaw) for o in nb]
+    _, alone, _ = decide_one(pts, t.observations, None, fit, 0.0, avoid, nb)
+    _, parallel, _ = decide_one(pts, t.observations, None, fit, 0.0, avoid, nb, yaws=(np.pi / 2,))
+    assert alone.length_known and alone.size_class == "20ft" and alone.length_margin > 1.0
+    assert not parallel.length_known and parallel.height_known
+
+
+def test_the_geometry_decides_only_what_it_decides_at_every_heading():
+    costs = {"20ft": 1.0, "40ft": 1.3, "20ft_hc": 1.2, "40ft_hc": 1.5}
+    assert decide_size(costs).length_known
+    flat = decide_size(costs, also=({"20ft": 1.0, "40ft": 1.02, "20ft_hc": 1.2, "40ft_hc": 1.3},))
+    assert not flat.length_known and flat.height_known and flat.length_margin == pytest.approx(0.02)
+    other = decide_size(costs, also=({"20ft": 1.3, "40ft": 1.0, "20ft_hc": 1.5, "40ft_hc": 1.2},))
+    assert not other.length_known and other.height_known  # decided, but the other way
+    coded = decide_size(costs, "40ft", also=({"20ft": 1.0, "40ft": 1.02, "20ft_hc": 1.2, "40ft_hc": 1.3},))
+    assert coded.size_class == "40ft" and coded.source == "code" and not coded.code_conflict

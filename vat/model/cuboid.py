@@ -446,7 +446,8 @@ def interpenetration(fp: np.ndarray, others: list) -> float:
 
 def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight: float = 1.0,
                size_class: str | None = None, avoid: list | None = None, occluders: list | None = None,
-               per_class: bool = False, seeds: list | None = None, turned: bool = False) -> Cuboid | None:
+               per_class: bool = False, seeds: list | None = None, turned: bool = False,
+               yaw: float | None = None) -> Cuboid | None:
     """Fit a yaw-oriented ISO container box to wall/roof points and the track's 2D boxes.
 
     Candidates (size class x the two axis assignments x face positions) are ranked by the
@@ -461,11 +462,12 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     (what ``vat.model.size`` decides the class from).  ``seeds``: (centre_xy, yaw, size
     class) of earlier fits, candidates too (a refit is then never worse than they are).
     With ``turned`` the best candidate whose axis lies across the winner's is refined too,
-    its cost kept as ``Cuboid.turned_cost`` (``Cuboid.orientation_open``).
+    its cost kept as ``Cuboid.turned_cost`` (``Cuboid.orientation_open``).  ``yaw``
+    (radians, modulo 90 degrees) replaces the yaw the points line up into walls along.
     ``Cuboid.cost`` is the fit's cost without the ``avoid`` term."""
     if len(xyz) < 6:
         return None
-    yaw0 = estimate_yaw(xyz[:, :2])
+    yaw0 = estimate_yaw(xyz[:, :2]) if yaw is None else float(yaw)
     # every track box has a say: a dozen of them, as this took once for speed, left a
     # container whose points lie on part of one face (R1 behind the car) up to 0.7 m off,
     # depending on which dozen

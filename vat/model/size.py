@@ -68,7 +68,7 @@ ROOF_MIDWAY = (STANDARD_HEIGHT + HIGH_CUBE_HEIGHT) / 2
 
 
 def decide_size(class_costs: dict, code_class: str | None = None, flat: float = FLAT_SHARE,
-                top: float | None = None) -> SizeDecision:
+                top: float | None = None, also: tuple = ()) -> SizeDecision:
     """The size class from each class's fit cost (``class_costs``, lower is better) and the
     class of the size-type code read on the container (``code_class``, or None).
 
@@ -84,7 +84,11 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
     below ``ROOF_MIDWAY``; docs/modelling.md).  A fit for
     high cube that the points do not bear out (their top below ``ROOF_MIDWAY``) therefore
     stands where no size-type code was read, and gives way to a code that says standard
-    (``yard_rows``' A02, a 40 ft standard door end whose fit says high cube by 7 %)."""
+    (``yard_rows``' A02, a 40 ft standard door end whose fit says high cube by 7 %).
+
+    ``also``: the class costs of the same evidence fitted at other headings the container
+    may have (``decide_one``); the geometry decides the length (height) only where it
+    decides the same at every one of them, with the smallest of their margins."""
     costs = {k: float(v) for k, v in class_costs.items() if k in SIZE_CLASSES}
     if not costs:
         raise ValueError("no size class was fitted")
@@ -95,6 +99,17 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
     m_hgt = _margin(costs, best, [k for k in costs if is_high_cube(k) != geo_hc])
     len_decided = m_len is not None and m_len > flat
     hgt_decided = m_hgt is not None and m_hgt > flat
+    for other in also:
+        oc = {k: float(v) for k, v in other.items() if k in SIZE_CLASSES}
+        if not oc:
+            continue
+        ob = min(oc, key=oc.get)
+        ml = _margin(oc, ob, [k for k in oc if length_of(k) != length_of(ob)])
+        mh = _margin(oc, ob, [k for k in oc if is_high_cube(k) != is_high_cube(ob)])
+        len_decided = len_decided and ml is not None and ml > flat and length_of(ob) == geo_len
+        hgt_decided = hgt_decided and mh is not None and mh > flat and is_high_cube(ob) == geo_hc
+        m_len = None if m_len is None or ml is None else min(m_len, ml)
+        m_hgt = None if m_hgt is None or mh is None else min(m_hgt, mh)
     hgt_weak = False  # decided by the fit alone, the points not bearing it out
     if hgt_decided and top is not None:
         if not geo_hc and top >= ROOF_MIDWAY:
@@ -163,20 +178,35 @@ def _may_hide(o: Occluder, fit: Cuboid, observations: list) -> bool:
 
 
 def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit: Cuboid, ground_z: float,
-               avoid: list, occluders: list) -> tuple[Cuboid, SizeDecision, bool]:
+               avoid: list, occluders: list, yaws: tuple = ()) -> tuple[Cuboid, SizeDecision, bool]:
     """One model's size decision among the others (a task of ``settle_sizes``): every
     class's fit with ``occluders`` (the other models' boxes as they may stand) and ``avoid``
     (their footprints), decided by ``decide_size``; returns the model's fit (replaced by the
     decided class's where that differs), the decision, and whether any class could be fitted
-    (if not, the model stays as it was and its code, if any, says the class)."""
+    (if not, the model stays as it was and its code, if any, says the class).
+
+    ``yaws``: other headings the container may have (its nearest neighbour's), at which
+    every class is fitted too; where the best of them explains the evidence as well as the
+    best at the model's own heading (within ``FLAT_SHARE``), the geometry decides only what
+    it decides alike at both (``decide_size(also=...)``).  A 40 ft box between neighbours 0.26 m away reaches
+    6 m past a 20 ft one: turned a degree from them (a door end's points rarely fix its
+    heading closer) it stands in their footprints and loses to the 20 ft box by that
+    alone, though parallel to them it explains the evidence as well."""
     res = fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True,
                      seeds=[(fit.centre[:2], fit.yaw, fit.size_class)])
+    more = [fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True, yaw=y)
+            for y in yaws]
     if res is None or not res.class_costs:
         known = code_class == fit.size_class
         return fit, SizeDecision(fit.size_class, "code" if known else "geometry", known, known, None, None, None,
                                  code_class), False
     top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
-    dec = decide_size(res.class_costs, code_class, top=top)
+    # a heading the container may have: one at which some class explains the evidence as
+    # well as the best class does at its own (within FLAT_SHARE)
+    best = min(res.class_costs.values())
+    also = tuple(m.class_costs for m in more if m is not None and m.class_costs
+                 and min(m.class_costs.values()) <= best * (1 + FLAT_SHARE) + 1e-9)
+    dec = decide_size(res.class_costs, code_class, top=top, also=also)
     # The decided class's fit among the others (the earlier fit was a candidate) where
     # it turns the box: a face that the fit without occluders took for a long side,
     # since the track boxes did not show the rest hidden behind a neighbour, turns to
@@ -186,6 +216,21 @@ def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit:
     alt = res.alternatives[dec.size_class]
     turned = abs(np.sin(alt.yaw - fit.yaw)) > np.sin(np.radians(45))
     return (alt if (dec.size_class != fit.size_class or turned) else fit), dec, True
+
+
+def _neighbour_yaw(fitted: list, k: int) -> tuple:
+    """The heading of model ``k``'s nearest neighbour (within ``AVOID_REACH_M``), as a
+    one-element tuple, where it differs from ``k``'s by half a degree or more modulo 90
+    degrees (``estimate_yaw``'s grid); else ()."""
+    fit = fitted[k][1]
+    others = [f for m, (_, f, _) in enumerate(fitted) if m != k]
+    if not others:
+        return ()
+    near = min(others, key=lambda f: float(np.linalg.norm(f.centre[:2] - fit.centre[:2])))
+    d = (near.yaw - fit.yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    if abs(d) < np.radians(0.5) or np.linalg.norm(near.centre[:2] - fit.centre[:2]) > AVOID_REACH_M:
+        return ()
+    return (float(near.yaw),)
 
 
 def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, rounds: int = 3,
@@ -209,13 +254,14 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
     codes = [code_class_of(g) for g, _, _ in fitted]
     occ = [Occluder.of(f) for _, f, _ in fitted]
     footprints = [f.footprint() for _, f, _ in fitted]
+    neighbour_yaws = [_neighbour_yaw(fitted, k) for k in range(len(fitted))]
     out: list = [None] * len(fitted)
     todo = set(range(len(fitted)))
     for _ in range(rounds):
         ks = sorted(todo)
         tasks = [(fitted[k][2], obs[k], codes[k], fitted[k][1], ground_z,
                   [footprints[m] for m in range(len(fitted)) if m != k],
-                  [occ[m] for m in range(len(fitted)) if m != k]) for k in ks]
+                  [occ[m] for m in range(len(fitted)) if m != k], neighbour_yaws[k]) for k in ks]
         results = workers.map(decide_one, tasks, "model: size classes", unit="models", final=False)
         changed = []
         for k, (new, dec, refitted) in zip(ks, results):
