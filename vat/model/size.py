@@ -194,13 +194,15 @@ def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit:
     alone, though parallel to them it explains the evidence as well."""
     res = fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True,
                      seeds=[(fit.centre[:2], fit.yaw, fit.size_class)])
-    more = [fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True, yaw=y)
-            for y in yaws]
     if res is None or not res.class_costs:
         known = code_class == fit.size_class
         return fit, SizeDecision(fit.size_class, "code" if known else "geometry", known, known, None, None, None,
                                  code_class), False
     top = float(np.percentile(pts[:, 2] - ground_z, 98)) if len(pts) else None
+    # the other headings can only take back what the geometry decided at this one
+    alone = decide_size(res.class_costs, None, top=top)
+    more = [fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True, yaw=y)
+            for y in (yaws if alone.length_known or alone.height_known else ())]
     # a heading the container may have: one at which some class explains the evidence as
     # well as the best class does at its own (within FLAT_SHARE)
     best = min(res.class_costs.values())
