@@ -392,3 +392,41 @@ def test_the_geometry_decides_only_what_it_decides_at_every_heading():
     assert not other.length_known and other.height_known  # decided, but the other way
     coded = decide_size(costs, "40ft", also=({"20ft": 1.0, "40ft": 1.02, "20ft_hc": 1.2, "40ft_hc": 1.3},))
     assert coded.size_class == "40ft" and coded.source == "code" and not coded.code_conflict
+
+
+def test_a_door_end_whose_points_fix_no_heading_takes_its_row_neighbours():
+    """A door end whose only texture is its tag and a corner casting above it has its
+    points on patches a hand wide, which line up along any heading; between neighbours
+    whose door ends fix theirs, it takes their heading (containers in a row stand
+    parallel), and its length, hidden behind them, is not decided 20 ft."""
+    rng = np.random.default_rng(11)
+    xs, tracks = _door_row(rng, ["20ft", "40ft", "20ft"])
+    patch = np.c_[xs[1] - 0.4 + rng.uniform(0, 0.16, 60), np.full(60, 4.0),
+                  np.r_[rng.uniform(1.05, 1.25, 40), rng.uniform(2.3, 2.5, 20)]]
+    tracks[1].xyz = patch + rng.normal(0, 0.01, patch.shape)
+    tracks[1].point_ids = rng.integers(10 ** 7, 10 ** 8, 60)
+    models = sorted(build_models(tracks, 0.0, ModelConfig(), log=lambda *a: None), key=lambda m: m["center"][0])
+    assert len(models) == 3
+    mid = models[1]
+    assert heading_error_deg(np.radians(mid["heading_deg"]), np.pi / 2) < 1.0
+    assert mid["length"] in ("unknown", "40ft")
+    if mid["length"] == "unknown":
+        assert abs(mid["end_face"][1] - 4.0) < 0.15 and abs(mid["end_face"][0] - xs[1]) < 0.3
+
+
+def test_a_face_whose_points_span_it_keeps_its_own_heading():
+    """The heading is taken from a neighbour only where that explains the evidence better:
+    a long side seen whole, 3 degrees off a neighbour's heading, keeps its own."""
+    from vat.model import Cuboid
+    from vat.model.size import SizeDecision, align_headings
+    rng = np.random.default_rng(2)
+    L, W, H = SIZE_CLASSES["20ft"]
+    yaw = np.radians(3.0)
+    a = rng.uniform(-L / 2, L / 2, 300)
+    side = np.c_[a * np.cos(yaw) + W / 2 * np.sin(yaw), a * np.sin(yaw) - W / 2 * np.cos(yaw),
+                 rng.uniform(0.3, H - 0.2, 300)] + rng.normal(0, 0.01, (300, 3))
+    own = fit_cuboid(side, [], 0.0, size_class="20ft")
+    nb = Cuboid(np.array([0.0, 5.0, 1.3]), 0.0, "20ft", SIZE_CLASSES["20ft"], 0.0, 0.5, 0.01, 0.1, 900)
+    dec = SizeDecision("20ft", "geometry", True, True, None, None, None)
+    out = align_headings([("a", own, side, dec), ("b", nb, np.zeros((0, 3)), dec)], lambda g: [], 0.0)
+    assert heading_error_deg(out[0][1].yaw, yaw) < 0.5 and out[1][1] is nb

@@ -286,6 +286,32 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
     return out
 
 
+def align_headings(decided: list, observations_of, ground_z: float) -> list:
+    """Each model ``(group, fit, points, SizeDecision)`` of ``settle_sizes``, fitted in
+    its decided class at its own heading and at its nearest neighbour's (the nearest model
+    with more points; ``_neighbour_yaw``), alike: where the fit at the neighbour's heading
+    explains the evidence better, the model takes it (containers in a row stand
+    parallel).  A few points on
+    a patch of a face (a door end whose only texture is its tag) line up along any
+    heading; a face whose points span it fixes its own.  The size decision stands; the
+    box is turned by the few degrees its points leave open, never across."""
+    out = list(decided)
+    order = sorted(range(len(out)), key=lambda k: out[k][1].n_points)
+    for k in order:
+        g, fit, pts, dec = out[k]
+        more = [(g2, f2, p2) for m, (g2, f2, p2, _) in enumerate(out) if m != k and f2.n_points > fit.n_points]
+        yaw = _neighbour_yaw(more + [(g, fit, pts)], len(more)) if more else ()
+        if not yaw:
+            continue
+        obs = observations_of(g)
+        mine = fit_cuboid(pts, obs, ground_z, size_class=fit.size_class, yaw=fit.yaw)
+        new = fit_cuboid(pts, obs, ground_z, size_class=fit.size_class, yaw=yaw[0])
+        if (mine is not None and new is not None and new.cost < mine.cost
+                and abs(np.sin(new.yaw - fit.yaw)) < np.sin(np.radians(45))):
+            out[k] = (g, new, pts, dec)
+    return out
+
+
 def size_fields(dec: SizeDecision, end) -> dict:
     """What a model (``models.json``) says of its size: where the class came from (``size_source``: code,
     geometry or both), how sure (``size_margin``: the next class's fit cost above the best,

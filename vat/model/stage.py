@@ -15,7 +15,7 @@ from .clouds import Observation, TrackCloud
 from .cuboid import fit_cuboid
 from .merge import _absorb_supported, _drop_non_containers, _separate, _size_hint, group_tracks, seen_apart
 from .points import _own_points, claim_shared_points
-from .size import seen_end, settle_sizes, size_fields
+from .size import align_headings, seen_end, settle_sizes, size_fields
 from .sphere import merge_spheres
 
 SPOT_BODY_HEIGHT = 0.52  # m: Spot's body frame above the ground while walking
@@ -163,6 +163,7 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     # the size class from every class's fit among the other models, the codes as evidence
     decided = settle_sizes(fitted, observations, lambda g: _size_hint([tracks[i] for i in g]), ground_z,
                            workers=workers)
+    decided = align_headings(decided, observations, ground_z)
     models = []
     for g, fit, _, dec in decided:
         models.append(_model_dict([tracks[i] for i in g], fit.centre, fit, fit.yaw, fit.size_class, fit.n_points,
