@@ -82,8 +82,8 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     footprint holds at least ``support`` of its points, and so does a track whose fit is
     open in its orientation (``Cuboid.orientation_open``) where a fit sure of its axes
     holds them; tracks left alone and unfitted that carry one firm identity (tag ID, ISO
-    code) are one container.  Tracks with different
-    identities are never joined, nor two groups holding tracks ``seen_apart``."""
+    code) are one container.  Tracks with different identities are never joined, nor two
+    groups holding tracks ``seen_apart``."""
     n = len(tracks)
     sets = UnionFind(n)
     ident = [[t.firm_tag, t.strong_code] for t in tracks]  # per set (at its root): its tag and code

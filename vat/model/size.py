@@ -188,10 +188,10 @@ def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit:
     ``yaws``: other headings the container may have (its nearest neighbour's), at which
     every class is fitted too; where the best of them explains the evidence as well as the
     best at the model's own heading (within ``FLAT_SHARE``), the geometry decides only what
-    it decides alike at both (``decide_size(also=...)``).  A 40 ft box between neighbours 0.26 m away reaches
-    6 m past a 20 ft one: turned a degree from them (a door end's points rarely fix its
-    heading closer) it stands in their footprints and loses to the 20 ft box by that
-    alone, though parallel to them it explains the evidence as well."""
+    it decides alike at both (``decide_size(also=...)``).  A 40 ft box between neighbours
+    0.26 m away reaches 6 m past a 20 ft one: turned a degree from them (a door end's
+    points rarely fix its heading closer) it stands in their footprints and loses to the
+    20 ft box by that alone, though parallel to them it explains the evidence as well."""
     res = fit_cuboid(pts, observations, ground_z, avoid=avoid, occluders=occluders, per_class=True,
                      seeds=[(fit.centre[:2], fit.yaw, fit.size_class)])
     if res is None or not res.class_costs:
@@ -291,10 +291,10 @@ def align_headings(decided: list, observations_of, ground_z: float) -> list:
     its decided class at its own heading and at its nearest neighbour's (the nearest model
     with more points; ``_neighbour_yaw``), alike: where the fit at the neighbour's heading
     explains the evidence better, the model takes it (containers in a row stand
-    parallel).  A few points on
-    a patch of a face (a door end whose only texture is its tag) line up along any
-    heading; a face whose points span it fixes its own.  The size decision stands; the
-    box is turned by the few degrees its points leave open, never across."""
+    parallel).  A few points on a patch of a face (a door end whose only texture is its
+    tag) line up along any heading; a face whose points span it fixes its own.  The size
+    decision stands; the box is turned by the few degrees its points leave open, never
+    across."""
     out = list(decided)
     order = sorted(range(len(out)), key=lambda k: out[k][1].n_points)
     for k in order:
