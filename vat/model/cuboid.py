@@ -431,6 +431,11 @@ class Cuboid:
         return (np.abs(u) <= self.size[0] / 2 + margin) & (np.abs(v) <= self.size[1] / 2 + margin)
 
 
+def axes_across(yaw_a: float, yaw_b: float) -> bool:
+    """Whether two boxes' long axes lie across each other (more than 45 degrees apart)."""
+    return bool(abs(np.sin(yaw_a - yaw_b)) > np.sin(np.radians(45)))
+
+
 def interpenetration(fp: np.ndarray, others: list) -> float:
     """How far a footprint stands inside others: the sum over ``others`` of the overlap's
     share of the smaller footprint, less ``OVERLAP_TOLERANCE``, where positive."""
@@ -579,8 +584,8 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     if not per_class:
         _, centre, yaw, cls = min(shortlist, key=lambda t: t[0])
         fit = refine(centre, yaw, cls)[1]
-        across = [t for t in shortlist if abs(np.sin(t[2] - yaw)) > np.sin(np.radians(45))]
-        if turned and across:
+        across = [t for t in shortlist if axes_across(t[2], yaw)] if turned else []
+        if across:
             _, c2, y2, k2 = min(across, key=lambda t: t[0])
             fit.turned_cost = refine(c2, y2, k2)[1].cost
         return fit

@@ -71,6 +71,12 @@ def _groups_apart(apart: set, ga, gb) -> bool:
     return any((min(i, j), max(i, j)) in apart for i in ga for j in gb)
 
 
+def _best_support(cloud: np.ndarray, fits: list, candidates: list) -> tuple[float, int]:
+    """(share, j): the share of ``cloud``'s points on ``fits[j]``'s footprint (grown by
+    ``SUPPORT_MARGIN_M``), for the candidate ``j`` holding the most (the last on a tie)."""
+    return max((float(fits[j].contains_xy(cloud[:, :2], margin=SUPPORT_MARGIN_M).mean()), j) for j in candidates)
+
+
 def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: list[np.ndarray] | None = None,
                  overlap: float = 0.30, support: float = 0.5, apart: set | None = None) -> list[list[int]]:
     """Which tracks show the same container (union-find).
@@ -110,8 +116,7 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
     sure = [j for j in fitted if not fits[j].orientation_open]
     for i in fitted:
         if clouds is not None and sure and fits[i].orientation_open and len(clouds[i]):
-            best, j = max((float(fits[j].contains_xy(clouds[i][:, :2], margin=SUPPORT_MARGIN_M).mean()), j)
-                          for j in sure)
+            best, j = _best_support(clouds[i], fits, sure)
             if best >= support:
                 led[i] = j
     fitted = [i for i in fitted if i not in led]
@@ -131,9 +136,8 @@ def group_tracks(tracks: list[TrackCloud], fits: list[Cuboid | None], clouds: li
         for i in range(n):
             if fits[i] is not None or not len(clouds[i]):
                 continue
-            share = [(float(fits[j].contains_xy(clouds[i][:, :2], margin=SUPPORT_MARGIN_M).mean()), j) for j in fitted]
-            if share:
-                best, j = max(share)
+            if fitted:
+                best, j = _best_support(clouds[i], fits, fitted)
                 if best >= support:
                     union(j, i)
     # Tracks that neither a fit nor a fitted footprint joined to one, each too sparse to

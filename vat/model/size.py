@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import box_corners
+from ..geometry import box_corners, heading_error_deg
 from ..iso6346 import SIZE_CLASSES
-from .cuboid import AVOID_REACH_M, FLAT_SHARE, Cuboid, Occluder, _fine_weights, fit_cuboid, hidden_by
+from .cuboid import AVOID_REACH_M, FLAT_SHARE, Cuboid, Occluder, _fine_weights, axes_across, fit_cuboid, hidden_by
 
 
 def length_of(size_class: str) -> str:
@@ -216,21 +216,18 @@ def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit:
     # image is cut between edge samples 0.5 m apart, and on the thesis surveys it
     # moved R1 (behind the car) from 0.02 m to 0.16 m off.
     alt = res.alternatives[dec.size_class]
-    turned = abs(np.sin(alt.yaw - fit.yaw)) > np.sin(np.radians(45))
-    return (alt if (dec.size_class != fit.size_class or turned) else fit), dec, True
+    return (alt if (dec.size_class != fit.size_class or axes_across(alt.yaw, fit.yaw)) else fit), dec, True
 
 
-def _neighbour_yaw(fitted: list, k: int) -> tuple:
-    """The heading of model ``k``'s nearest neighbour (within ``AVOID_REACH_M``), as a
-    one-element tuple, where it differs from ``k``'s by half a degree or more modulo 90
-    degrees (``estimate_yaw``'s grid); else ()."""
-    fit = fitted[k][1]
-    others = [f for m, (_, f, _) in enumerate(fitted) if m != k]
+def _neighbour_yaw(fit: Cuboid, others: list) -> tuple:
+    """The heading of the nearest of the fits ``others`` to ``fit`` (within
+    ``AVOID_REACH_M``), as a one-element tuple, where it differs from ``fit``'s by half a
+    degree or more modulo 90 degrees (``estimate_yaw``'s grid); else ()."""
     if not others:
         return ()
     near = min(others, key=lambda f: float(np.linalg.norm(f.centre[:2] - fit.centre[:2])))
-    d = (near.yaw - fit.yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4
-    if abs(d) < np.radians(0.5) or np.linalg.norm(near.centre[:2] - fit.centre[:2]) > AVOID_REACH_M:
+    if (heading_error_deg(near.yaw, fit.yaw, symmetry_deg=90.0) < 0.5
+            or np.linalg.norm(near.centre[:2] - fit.centre[:2]) > AVOID_REACH_M):
         return ()
     return (float(near.yaw),)
 
@@ -256,7 +253,8 @@ def settle_sizes(fitted: list, observations_of, code_class_of, ground_z: float, 
     codes = [code_class_of(g) for g, _, _ in fitted]
     occ = [Occluder.of(f) for _, f, _ in fitted]
     footprints = [f.footprint() for _, f, _ in fitted]
-    neighbour_yaws = [_neighbour_yaw(fitted, k) for k in range(len(fitted))]
+    neighbour_yaws = [_neighbour_yaw(f, [o for m, (_, o, _) in enumerate(fitted) if m != k])
+                      for k, (_, f, _) in enumerate(fitted)]
     out: list = [None] * len(fitted)
     todo = set(range(len(fitted)))
     for _ in range(rounds):
@@ -299,15 +297,13 @@ def align_headings(decided: list, observations_of, ground_z: float) -> list:
     order = sorted(range(len(out)), key=lambda k: out[k][1].n_points)
     for k in order:
         g, fit, pts, dec = out[k]
-        more = [(g2, f2, p2) for m, (g2, f2, p2, _) in enumerate(out) if m != k and f2.n_points > fit.n_points]
-        yaw = _neighbour_yaw(more + [(g, fit, pts)], len(more)) if more else ()
+        yaw = _neighbour_yaw(fit, [f for m, (_, f, _, _) in enumerate(out) if m != k and f.n_points > fit.n_points])
         if not yaw:
             continue
         obs = observations_of(g)
         mine = fit_cuboid(pts, obs, ground_z, size_class=fit.size_class, yaw=fit.yaw)
         new = fit_cuboid(pts, obs, ground_z, size_class=fit.size_class, yaw=yaw[0])
-        if (mine is not None and new is not None and new.cost < mine.cost
-                and abs(np.sin(new.yaw - fit.yaw)) < np.sin(np.radians(45))):
+        if mine is not None and new is not None and new.cost < mine.cost and not axes_across(new.yaw, fit.yaw):
             out[k] = (g, new, pts, dec)
     return out
 
