@@ -229,6 +229,20 @@ def test_fixed_input_size_is_used(tmp_path):
     assert np.allclose(boxes[0], [256, 288, 384, 352], atol=0.01)
 
 
+def test_fixed_wide_input_fills_with_a_ring_frame(tmp_path):
+    """A model exported at a wide input (``--size 576x320``) takes a 1920x1080 frame nearly
+    whole (scale 320 / 1080, grey bands of 3 and 4 px at the sides), where a square input
+    spends 44 % of its pixels on bands above and below."""
+    out = np.array([[288, 160, 60, 30, 0.9]] + [[0, 0, 1, 1, 0]] * 9, np.float32).T[None]
+    model = _const_model(tmp_path / "wide.onnx", out, input_shape=(1, 3, 320, 576))
+    det = Detector(DetectConfig(model=str(model)))
+    assert det.size == (320, 576)
+    blob, r, pad = det.letterbox(np.full((1080, 1920, 3), 90, np.uint8))
+    assert blob.shape == (1, 3, 320, 576) and pad == (3, 0) and abs(r - 320 / 1080) < 1e-9
+    boxes, _ = det(np.full((1080, 1920, 3), 90, np.uint8))
+    assert np.allclose(boxes[0], (np.array([258, 145, 318, 175]) - [3, 0, 3, 0]) * 1080 / 320, atol=0.01)
+
+
 def test_wrong_shaped_models(tmp_path):
     model = _const_model(tmp_path / "rank2.onnx", np.zeros((5, 10), np.float32))
     with pytest.raises(VatError, match="rank2.onnx.*rank 3"):

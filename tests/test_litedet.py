@@ -135,6 +135,37 @@ def test_held_out_photos_are_never_read_by_the_trainer(tmp_path, monkeypatch):
     assert read and not set(read) & set(held)
 
 
+def test_crowded_photos_are_scored_apart(tmp_path):
+    """``photo_crowding`` splits labelled photos by how many containers they hold (the
+    compare tool scores each part beside the pooled score); other classes do not count."""
+    from vat.evaluate_detections import CROWDED_PHOTO_BOXES, photo_crowding
+    import json
+
+    def photo(name, n, other=0):
+        cv2.imwrite(str(tmp_path / f"{name}.jpg"), np.full((60, 80, 3), 100, np.uint8))
+        labels = [{"label_type": "box", "label_class": "container", "centre": {"x": 5 + i % 70, "y": 30},
+                   "size": {"x": 4, "y": 4}} for i in range(n)]
+        labels += [{"label_type": "box", "label_class": "truck", "centre": {"x": 40, "y": 30},
+                    "size": {"x": 10, "y": 10}}] * other
+        (tmp_path / f"{name}__labels.json").write_text(json.dumps({"labels": labels}))
+
+    photo("a", 1)
+    photo("b", CROWDED_PHOTO_BOXES, other=5)
+    photo("c", CROWDED_PHOTO_BOXES + 1)
+    photo("d", 0)
+    assert photo_crowding(tmp_path) == (["a.jpg", "b.jpg", "d.jpg"], ["c.jpg"])
+    assert photo_crowding(tmp_path, ["c.jpg", "a.jpg"]) == (["a.jpg"], ["c.jpg"])
+
+
+def test_export_input_shapes():
+    from tools.detector.export import input_shape
+    assert input_shape("384") == (384, 384) and input_shape(448) == (448, 448)
+    assert input_shape("576x320") == (576, 320) and input_shape("576X320") == (576, 320)
+    for bad in ("500x320", "576x", "x", "16", "576x320x3"):
+        with pytest.raises(SystemExit):
+            input_shape(bad)
+
+
 # ----------------------------------------------------------------------------- boxes stay exact
 
 def test_fisheye_warp_boxes_bound_the_warped_object():

@@ -193,6 +193,25 @@ def held_out_photos(photos_dir) -> list[str]:
     return photo_split(photos_dir)[1]
 
 
+# A photo with more labelled containers than this is a crowded scene (a terminal's stacks
+# from above, a ship's deck): no ring-camera view of the simulated surveys holds more than 8
+# (their ``truth/boxes.json``), and 11 of the 45 held-out photos hold 22 to 176, 704 of their
+# 835 boxes.  Pooled COCO scores weigh every box alike, so those photos decide the pooled AP.
+CROWDED_PHOTO_BOXES = 20
+
+
+def photo_crowding(photos_dir, names=None, most: int = CROWDED_PHOTO_BOXES) -> tuple[list[str], list[str]]:
+    """The labelled photos ``names`` (default all) split by how many containers they hold:
+    (at most ``most``, more than ``most``), each in sorted order."""
+    truth = photo_truth(photos_dir, names)
+    count = {im["id"]: 0 for im in truth["images"]}
+    for a in truth["annotations"]:
+        count[a["image_id"]] += 1
+    few = [im["file_name"] for im in truth["images"] if count[im["id"]] <= most]
+    crowded = [im["file_name"] for im in truth["images"] if count[im["id"]] > most]
+    return few, crowded
+
+
 def evaluate_photos(photos_dir, detections=None, cfg: DetectConfig | None = None, names=None, log=None) -> dict:
     """COCO scores on labelled photos: ``detections`` a results list or JSON path (matched by
     ``file_name``); None runs :func:`vat.detect.detect_images` with ``cfg`` first."""
@@ -260,6 +279,11 @@ def main(argv=None) -> int:
             res = evaluate_photos(a.photos, cfg=DetectConfig(model=a.model), names=names)
             everything["photos"] = res
             rows.append(("photos", "held-out" if names else "all", res["overall"]))
+            # apart: the photos holding few containers, and the crowded ones (see CROWDED_PHOTO_BOXES)
+            for key, part in zip((f"<={CROWDED_PHOTO_BOXES}", f">{CROWDED_PHOTO_BOXES}"), photo_crowding(a.photos, names)):
+                if part:
+                    everything[f"photos{key}"] = r = evaluate_photos(a.photos, cfg=DetectConfig(model=a.model), names=part)
+                    rows.append(("photos", key, r["overall"]))
     except VatError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

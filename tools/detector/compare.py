@@ -2,7 +2,8 @@
 workspace per survey (symlinks to the survey's ``survey/`` and ``truth/``) gets
 ``detections/`` from ``vat.detect.detect_workspace`` (skipped where they are already
 there), then COCO AP / AP50 / AP75 / AR from ``vat.evaluate_detections`` on those
-workspaces and on the held-out photos (``held_out_photos``: every 5th by sorted name)::
+workspaces and on the held-out photos (``held_out_photos``: every 5th by sorted name), pooled
+and apart by ``photo_crowding`` (photos holding at most 20 containers, and the crowded ones)::
 
     python -m tools.detector compare --out /tmp/det16/score \\
         --model vat/models/container_detector_448.onnx --model vat/models/container_detector_lite0.onnx \\
@@ -22,7 +23,8 @@ KEYS = ("AP", "AP50", "AP75", "AR")
 def cmd_compare(a):
     from vat.config import DetectConfig
     from vat.detect import detect_workspace
-    from vat.evaluate_detections import evaluate_detections, evaluate_photos, format_tables, held_out_photos
+    from vat.evaluate_detections import (CROWDED_PHOTO_BOXES, evaluate_detections, evaluate_photos, format_tables,
+                                         held_out_photos, photo_crowding)
     out = Path(a.out)
     scores, rows = {}, []
     for model in a.model:
@@ -45,9 +47,17 @@ def cmd_compare(a):
             scores[tag][src.name] = res["overall"]
             rows += [(f"{src.name}", short, res["overall"])]
         if a.photos:
-            res = evaluate_photos(a.photos, cfg=cfg, names=held_out_photos(a.photos))
-            scores[tag]["photos"] = res["overall"]
-            rows.append(("photos", short, res["overall"]))
+            held = held_out_photos(a.photos)
+            few, crowded = photo_crowding(a.photos, held)
+            # the pooled score, then apart: photos holding a ring-camera view's few containers,
+            # and the crowded ones (stacks from above, ships' decks) whose many small boxes
+            # weigh most in the pooled one
+            for key, names in (("photos", held), (f"photos<={CROWDED_PHOTO_BOXES}", few),
+                               (f"photos>{CROWDED_PHOTO_BOXES}", crowded)):
+                if names:
+                    res = evaluate_photos(a.photos, cfg=cfg, names=names)
+                    scores[tag][key] = res["overall"]
+                    rows.append((key, short, res["overall"]))
     print(format_tables(rows))
     sets = list(next(iter(scores.values())))
     print("\nAP / AP50 / AP75 / AR")
