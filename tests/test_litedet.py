@@ -113,6 +113,25 @@ def test_net_output_contract():
     assert out.shape == (1, 5, 1600)
 
 
+def test_export_of_every_cell_keeps_neighbouring_peaks():
+    """Exported with ``peaks=False`` every cell is a candidate with its own score (the
+    sigmoid of its heat), so two containers whose centres fall in adjacent cells both reach
+    the NMS; with 3x3 peak picking only the stronger does.  The boxes are the same."""
+    _train_extra()
+    import torch
+    from tools.detector.net import build_net
+    net = build_net(pretrained=False).eval()
+    x = torch.rand(1, 3, 192, 320, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        heat = torch.sigmoid(net(x)[0]).flatten()
+        peaks = td.Exported.wrap(net).eval()(x)[0]
+        every = td.Exported.wrap(net, peaks=False).eval()(x)[0]
+    assert every.shape == peaks.shape == (5, 24 * 40)
+    assert torch.allclose(every[4], heat) and torch.allclose(every[:4], peaks[:4])
+    kept = peaks[4] > 0
+    assert 0 < int(kept.sum()) < kept.numel() and torch.allclose(peaks[4][kept], heat[kept])
+
+
 # ----------------------------------------------------------------------------- the split
 
 @pytest.mark.skipif(not PHOTOS.is_dir(), reason=f"{PHOTOS} not here")

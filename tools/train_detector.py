@@ -440,9 +440,13 @@ class Exported:
     """The net plus decoding, as exported: (1, 5, N) rows cx, cy, w, h, score (YOLO layout)."""
 
     @staticmethod
-    def wrap(net, flip=False, size=0, scales=()):
+    def wrap(net, flip=False, size=0, scales=(), peaks=True):
         """``flip``: also run the horizontally mirrored image and average the two heat maps
-        and box distances (left and right swapped) before picking peaks.  ``scales``
+        and box distances (left and right swapped) before picking peaks.  ``peaks``: a cell
+        is a candidate only where its score is the largest of its 3x3 neighbourhood
+        (CenterNet's peak picking); ``False``: every cell is one, and ``vat.detect``'s
+        non-maximum suppression alone removes a box's duplicates, so neighbours whose
+        centres fall in adjacent cells (stacks in a crowded photo) both survive.  ``scales``
         (smaller square inputs, multiples of 64, for a fixed input ``size``): also run the
         image resized to each (bilinear), bring its heat map and box distances back to the
         input's stride-8 grid (bilinear; distances times size / scale) and average them in
@@ -475,8 +479,7 @@ class Exported:
                     dist = dist + F.interpolate(sd, size=grid, mode="bilinear", align_corners=False) * (size / s)
                 if scales:
                     heat, dist = heat / (1 + len(scales)), dist / (1 + len(scales))
-                peak = (F.max_pool2d(heat, 3, 1, 1) == heat).to(heat.dtype)
-                score = heat * peak
+                score = heat * (F.max_pool2d(heat, 3, 1, 1) == heat).to(heat.dtype) if peaks else heat
                 h, w = grid
                 ys = (torch.arange(h, dtype=heat.dtype) + 0.5) * STRIDE - 0.5
                 xs = (torch.arange(w, dtype=heat.dtype) + 0.5) * STRIDE - 0.5
