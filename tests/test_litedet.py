@@ -132,6 +132,27 @@ def test_export_of_every_cell_keeps_neighbouring_peaks():
     assert 0 < int(kept.sum()) < kept.numel() and torch.allclose(peaks[4][kept], heat[kept])
 
 
+@pytest.mark.skipif(not PHOTOS.is_dir(), reason=f"{PHOTOS} not here")
+def test_training_with_a_step_schedule_is_reproducible(tmp_path):
+    """Two runs of ``train --steps N`` with the same seed give the same weights, bit for bit
+    (one thread; the schedule follows the steps, not the machine's speed)."""
+    _train_extra()
+    import argparse
+    import torch
+    from tools.detector import train
+    (tmp_path / "sim").mkdir()
+    weights = []
+    for name in ("a", "b"):
+        ap = argparse.ArgumentParser()
+        train.add_args(ap)
+        train.cmd_train(ap.parse_args(["--cache", str(tmp_path), "--name", name, "--steps", "2", "--batch", "1",
+                                       "--input", "128", "--square-frac", "1", "--warmup", "1", "--photos", str(PHOTOS)]))
+        weights.append(torch.load(tmp_path / f"{name}.pt")["model"])
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    import json
+    assert json.loads((tmp_path / "a_info.json").read_text())["schedule"] == "2 steps"
+
+
 # ----------------------------------------------------------------------------- the split
 
 @pytest.mark.skipif(not PHOTOS.is_dir(), reason=f"{PHOTOS} not here")

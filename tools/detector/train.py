@@ -1,5 +1,6 @@
 """The LiteDet training loop: seeded, on a wall-time budget (warm-up, then cosine decay
-over the budget), a checkpoint every ``--ckpt-every`` steps so a run can be stopped early
+over the budget) or, with ``--steps N``, over N steps (the same schedule on any machine,
+however loaded), a checkpoint every ``--ckpt-every`` steps so a run can be stopped early
 and exported from its last checkpoint.
 
 The backbone's stem and first three blocks (strides 2 and 4: edges and colour blobs) stay
@@ -67,7 +68,10 @@ def cmd_train(a):
     ckpt = Path(a.cache) / f"{a.name}.pt"
     set_train(net, frozen)
     while True:
-        frac = min((time.time() - t0) / budget, 1.0) if budget > 0 else 1.0
+        if a.steps:  # the schedule by steps: a rerun follows it exactly, however loaded the machine
+            frac = step / a.steps
+        else:  # by wall time: as far as the budget allows on this machine
+            frac = min((time.time() - t0) / budget, 1.0) if budget > 0 else 1.0
         if frac >= 1.0 or (a.max_steps and step >= a.max_steps) or Path(a.cache, f"{a.name}.stop").exists():
             break
         lr = a.lr * min(1.0, (step + 1) / a.warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
@@ -106,7 +110,8 @@ def cmd_train(a):
         if step % a.ckpt_every == 0:
             torch.save({"model": net.state_dict(), "step": step, "seen": seen}, ckpt)
             torch.save({"model": net.state_dict(), "step": step, "seen": seen}, ckpt.with_name(f"{a.name}_s{step}.pt"))
-    info = {"init": a.init, "input": a.input, "steps": step, "samples": seen, "minutes": (time.time() - t0) / 60,
+    info = {"init": a.init, "input": a.input, "steps": step,
+            "schedule": f"{a.steps} steps" if a.steps else f"{a.minutes} min", "samples": seen, "minutes": (time.time() - t0) / 60,
             "batch": a.batch, "square_frac": a.square_frac, "sim_views": len(mix.sim.sim), "photos_train": len(photos),
             "photos_held_out": len(held), "params": n_params, "trained_params": n_train, "lr": a.lr,
             "backbone_lr_mult": a.backbone_lr_mult, "frozen_blocks": a.frozen_blocks,
@@ -121,6 +126,9 @@ def add_args(t):
     t.add_argument("--photos", default=str(td.PHOTOS))
     t.add_argument("--minutes", type=float, default=90.0, help="wall-time budget (the schedule follows it)")
     t.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: the budget only)")
+    t.add_argument("--steps", type=int, default=0,
+                   help="run this many steps, the learning-rate schedule following them instead of "
+                        "--minutes (reproducible on any machine; 0: the wall-time budget)")
     t.add_argument("--batch", type=int, default=8, help="square batch size (frame batches: as many pixels)")
     t.add_argument("--square-frac", type=float, default=0.5, help="share of square (photo) batches")
     t.add_argument("--lr", type=float, default=2e-3)
