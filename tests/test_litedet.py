@@ -61,7 +61,7 @@ def test_shipped_model_runs_with_onnxruntime_alone():
     name, *rest = out.stdout.split()
     line = out.stdout.strip()
     assert name == "images"
-    assert "[1, 3, 384, 384] output0 (1, 5, 2304) yolo 0 {0: 'container'} 384 False" in line, line
+    assert "[1, 3, 320, 576] output0 (1, 5, 2880) yolo 0 {0: 'container'} 576x320 False" in line, line
 
 
 def test_shipped_model_runs_through_vat_detect():
