@@ -196,6 +196,25 @@ def test_crowded_photos_are_scored_apart(tmp_path):
     assert photo_crowding(tmp_path) == (["a.jpg", "b.jpg", "d.jpg"], ["c.jpg"])
     assert photo_crowding(tmp_path, ["c.jpg", "a.jpg"]) == (["a.jpg"], ["c.jpg"])
 
+    # scored pooled and apart from one run of the detector, as evaluate_photos scores each
+    import vat.evaluate_detections as ed
+    dets = [{"file_name": "a.jpg", "bbox": [3, 28, 4, 4], "score": 0.9, "category_id": 1},
+            {"file_name": "c.jpg", "bbox": [7, 28, 4, 4], "score": 0.8, "category_id": 1}]
+    runs = []
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(ed, "_detect_photos", lambda d, cfg, files, log=None: (runs.append(files), dets)[1])
+    try:
+        got = ed.evaluate_photos_by_crowding(tmp_path, names=["a.jpg", "c.jpg", "d.jpg"])
+        few_only = ed.evaluate_photos_by_crowding(tmp_path, names=["a.jpg"])
+    finally:
+        monkey.undo()
+    assert runs == [["a.jpg", "c.jpg", "d.jpg"], ["a.jpg"]]
+    assert list(got) == ["photos", f"photos<={CROWDED_PHOTO_BOXES}", f"photos>{CROWDED_PHOTO_BOXES}"]
+    for key, names in (("photos", ["a.jpg", "c.jpg", "d.jpg"]), (f"photos<={CROWDED_PHOTO_BOXES}", ["a.jpg", "d.jpg"]),
+                       (f"photos>{CROWDED_PHOTO_BOXES}", ["c.jpg"])):
+        assert got[key] == ed.evaluate_photos(tmp_path, dets, names=names)
+    assert list(few_only) == ["photos", f"photos<={CROWDED_PHOTO_BOXES}"]  # no crowded photo: no such part
+
 
 def test_export_input_shapes():
     from tools.detector.export import input_shape

@@ -212,22 +212,37 @@ def photo_crowding(photos_dir, names=None, most: int = CROWDED_PHOTO_BOXES) -> t
     return few, crowded
 
 
+def _detect_photos(photos_dir, cfg: DetectConfig | None, file_names: list, log=None) -> list:
+    """:func:`vat.detect.detect_images` on the photos ``file_names``: its results list."""
+    from .detect import detect_images
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "det.json"
+        detect_images(photos_dir, out, cfg, log=log or (lambda *a: None), names=file_names)
+        return json.loads(out.read_text())
+
+
 def evaluate_photos(photos_dir, detections=None, cfg: DetectConfig | None = None, names=None, log=None) -> dict:
     """COCO scores on labelled photos: ``detections`` a results list or JSON path (matched by
     ``file_name``); None runs :func:`vat.detect.detect_images` with ``cfg`` first."""
     truth = photo_truth(photos_dir, names)
     if detections is None:
-        from .detect import detect_images
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "det.json"
-            detect_images(photos_dir, out, cfg, log=log or (lambda *a: None), names=[im["file_name"] for im in truth["images"]])
-            detections = json.loads(out.read_text())
+        detections = _detect_photos(photos_dir, cfg, [im["file_name"] for im in truth["images"]], log)
     elif not isinstance(detections, list):
         detections = read_json(Path(detections), "detections")
     id_of = {im["file_name"]: im["id"] for im in truth["images"]}
     dets = [dict(d, image_id=id_of[d["file_name"]]) for d in detections if d.get("file_name") in id_of]
     return {"overall": coco_scores(truth, dets), "images": len(truth["images"]), "truth_boxes": len(truth["annotations"]),
             "detections": len(dets)}
+
+
+def evaluate_photos_by_crowding(photos_dir, cfg: DetectConfig | None = None, names=None, log=None) -> dict:
+    """:func:`evaluate_photos` of the labelled photos ``names`` (default all) pooled
+    (``"photos"``) and apart by :func:`photo_crowding` (``"photos<=20"``, ``"photos>20"``; a
+    part that no photo falls in is left out), the detector run once over them all."""
+    few, crowded = photo_crowding(photos_dir, names)
+    dets = _detect_photos(photos_dir, cfg, sorted(few + crowded), log)
+    parts = {"photos": few + crowded, f"photos<={CROWDED_PHOTO_BOXES}": few, f"photos>{CROWDED_PHOTO_BOXES}": crowded}
+    return {key: evaluate_photos(photos_dir, dets, names=part) for key, part in parts.items() if part}
 
 
 # ------------------------------------------------------------------ printing
@@ -276,14 +291,10 @@ def main(argv=None) -> int:
             rows += rows_of(name, res)
         if a.photos:
             names = None if a.all_photos else held_out_photos(a.photos)
-            res = evaluate_photos(a.photos, cfg=DetectConfig(model=a.model), names=names)
-            everything["photos"] = res
-            rows.append(("photos", "held-out" if names else "all", res["overall"]))
-            # apart: the photos holding few containers, and the crowded ones (see CROWDED_PHOTO_BOXES)
-            for key, part in zip((f"<={CROWDED_PHOTO_BOXES}", f">{CROWDED_PHOTO_BOXES}"), photo_crowding(a.photos, names)):
-                if part:
-                    everything[f"photos{key}"] = r = evaluate_photos(a.photos, cfg=DetectConfig(model=a.model), names=part)
-                    rows.append(("photos", key, r["overall"]))
+            # pooled, then apart: the photos holding few containers, and the crowded ones
+            for key, res in evaluate_photos_by_crowding(a.photos, DetectConfig(model=a.model), names).items():
+                everything[key] = res
+                rows.append(("photos", key[len("photos"):] or ("held-out" if names else "all"), res["overall"]))
     except VatError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

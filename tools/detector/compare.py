@@ -23,8 +23,7 @@ KEYS = ("AP", "AP50", "AP75", "AR")
 def cmd_compare(a):
     from vat.config import DetectConfig
     from vat.detect import detect_workspace
-    from vat.evaluate_detections import (CROWDED_PHOTO_BOXES, evaluate_detections, evaluate_photos, format_tables,
-                                         held_out_photos, photo_crowding)
+    from vat.evaluate_detections import evaluate_detections, evaluate_photos_by_crowding, format_tables, held_out_photos
     out = Path(a.out)
     scores, rows = {}, []
     for model in a.model:
@@ -47,17 +46,12 @@ def cmd_compare(a):
             scores[tag][src.name] = res["overall"]
             rows += [(f"{src.name}", short, res["overall"])]
         if a.photos:
-            held = held_out_photos(a.photos)
-            few, crowded = photo_crowding(a.photos, held)
             # the pooled score, then apart: photos holding a ring-camera view's few containers,
             # and the crowded ones (stacks from above, ships' decks) whose many small boxes
             # weigh most in the pooled one
-            for key, names in (("photos", held), (f"photos<={CROWDED_PHOTO_BOXES}", few),
-                               (f"photos>{CROWDED_PHOTO_BOXES}", crowded)):
-                if names:
-                    res = evaluate_photos(a.photos, cfg=cfg, names=names)
-                    scores[tag][key] = res["overall"]
-                    rows.append((key, short, res["overall"]))
+            for key, res in evaluate_photos_by_crowding(a.photos, cfg, held_out_photos(a.photos)).items():
+                scores[tag][key] = res["overall"]
+                rows.append((key, short, res["overall"]))
     print(format_tables(rows))
     sets = list(next(iter(scores.values())))
     print("\nAP / AP50 / AP75 / AR")
