@@ -146,7 +146,8 @@ def test_training_with_a_step_schedule_is_reproducible(tmp_path):
         ap = argparse.ArgumentParser()
         train.add_args(ap)
         train.cmd_train(ap.parse_args(["--cache", str(tmp_path), "--name", name, "--steps", "2", "--batch", "1",
-                                       "--input", "128", "--square-frac", "1", "--warmup", "1", "--photos", str(PHOTOS)]))
+                                       "--input", "128", "--square-frac", "1", "--warmup", "1",
+                                       "--photos", str(PHOTOS)]))
         weights.append(torch.load(tmp_path / f"{name}.pt")["model"])
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
     import json

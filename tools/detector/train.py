@@ -111,7 +111,8 @@ def cmd_train(a):
             torch.save({"model": net.state_dict(), "step": step, "seen": seen}, ckpt)
             torch.save({"model": net.state_dict(), "step": step, "seen": seen}, ckpt.with_name(f"{a.name}_s{step}.pt"))
     info = {"init": a.init, "input": a.input, "steps": step,
-            "schedule": f"{a.steps} steps" if a.steps else f"{a.minutes} min", "samples": seen, "minutes": (time.time() - t0) / 60,
+            "schedule": f"{a.steps} steps" if a.steps else f"{a.minutes} min", "samples": seen,
+            "minutes": (time.time() - t0) / 60,
             "batch": a.batch, "square_frac": a.square_frac, "sim_views": len(mix.sim.sim), "photos_train": len(photos),
             "photos_held_out": len(held), "params": n_params, "trained_params": n_train, "lr": a.lr,
             "backbone_lr_mult": a.backbone_lr_mult, "frozen_blocks": a.frozen_blocks,

@@ -60,6 +60,14 @@ def _margin(costs: dict, best: str, others) -> float | None:
     return (min(rest) - costs[best]) / max(costs[best], 1e-9)
 
 
+def _axis_margins(costs: dict) -> tuple[str, float | None, float | None]:
+    """(the best class, the best class of the other length's cost above it, and of the
+    other height's, each as a share of the best: ``_margin``) of class costs."""
+    best = min(costs, key=costs.get)
+    return (best, _margin(costs, best, [k for k in costs if length_of(k) != length_of(best)]),
+            _margin(costs, best, [k for k in costs if is_high_cube(k) != is_high_cube(best)]))
+
+
 # The roof of a standard container is 2.591 m high, a high cube's 2.896 m (ISO 668); the
 # height halfway between tells which one the points' top is nearer.
 STANDARD_HEIGHT = SIZE_CLASSES["20ft"][2]
@@ -92,20 +100,16 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
     costs = {k: float(v) for k, v in class_costs.items() if k in SIZE_CLASSES}
     if not costs:
         raise ValueError("no size class was fitted")
-    best = min(costs, key=costs.get)
+    best, m_len, m_hgt = _axis_margins(costs)
     geo_len, geo_hc = length_of(best), is_high_cube(best)
     m_all = _margin(costs, best, [k for k in costs if k != best])
-    m_len = _margin(costs, best, [k for k in costs if length_of(k) != geo_len])
-    m_hgt = _margin(costs, best, [k for k in costs if is_high_cube(k) != geo_hc])
     len_decided = m_len is not None and m_len > flat
     hgt_decided = m_hgt is not None and m_hgt > flat
     for other in also:
         oc = {k: float(v) for k, v in other.items() if k in SIZE_CLASSES}
         if not oc:
             continue
-        ob = min(oc, key=oc.get)
-        ml = _margin(oc, ob, [k for k in oc if length_of(k) != length_of(ob)])
-        mh = _margin(oc, ob, [k for k in oc if is_high_cube(k) != is_high_cube(ob)])
+        ob, ml, mh = _axis_margins(oc)
         len_decided = len_decided and ml is not None and ml > flat and length_of(ob) == geo_len
         hgt_decided = hgt_decided and mh is not None and mh > flat and is_high_cube(ob) == geo_hc
         m_len = None if m_len is None or ml is None else min(m_len, ml)
