@@ -69,33 +69,6 @@ def test_forget_drops_what_the_workers_built(two_workers):
     assert sum(two_workers.client.run(_cache_size).values()) == 0
 
 
-def test_forget_restarts_our_own_workers_and_only_clears_a_cluster_we_joined():
-    """Between stages our local cluster's workers are fresh processes (all a stage took
-    from the system goes back); the workers of a cluster reached by ``--scheduler`` are
-    someone else's: they keep running and only drop vat's cache."""
-    own = Workers(2, log=lambda *a: None)
-    try:
-        assert own.n == 2  # started
-        before = set(own.client.run(os.getpid).values())
-        own.forget()
-        after = set(own.client.run(os.getpid).values())
-        assert len(before) == len(after) == 2 and not before & after
-        assert own.map(_square, [(k,) for k in range(6)]) == [k * k for k in range(6)]
-    finally:
-        own.close()
-    cluster = dd.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0")
-    joined = Workers(scheduler=cluster.scheduler_address, log=lambda *a: None)
-    try:
-        assert joined.map(_cached, [(k,) for k in range(3)]) == [0, 1, 2]
-        before = set(joined.client.run(os.getpid).values())
-        joined.forget()
-        assert set(joined.client.run(os.getpid).values()) == before
-        assert sum(joined.client.run(_cache_size).values()) == 0
-    finally:
-        joined.close()
-        cluster.close()
-
-
 def test_chunks_keep_order_and_cover_everything():
     seq = list(range(23))
     for n in (1, 2, 5, 23, 40):

@@ -214,19 +214,10 @@ class Workers:
 
     def forget(self) -> None:
         """Drop what the workers built for the last stage (ONNX sessions, the OCR engine, the
-        survey) so it does not stay in memory through the stages that follow.  The workers
-        of our own local cluster are restarted (Dask's ``Client.restart``: fresh processes,
-        under a second here): a process that has run a stage keeps most of what it took
-        from the system, freed or not (``vat run`` on ``thesis_sunny``, two workers: peak of
-        all processes 1103 MB with ``_forget`` alone, 781 MB with restarts, the same
-        models).  A cluster reached with ``--scheduler`` is someone's to manage: its workers
-        only forget."""
+        survey) so it does not stay in memory through the stages that follow."""
         if self.client is not None:
             try:
-                if self._cluster is not None:
-                    self.client.restart()
-                else:
-                    self.client.run(_forget)
+                self.client.run(_forget)
             except Exception:  # a worker that went away has nothing left to forget
                 pass
 
