@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,87 @@ def test_forget_drops_what_the_workers_built(two_workers):
     assert sum(two_workers.client.run(_cache_size).values()) >= 8
     two_workers.forget()
     assert sum(two_workers.client.run(_cache_size).values()) == 0
+
+
+def test_forget_restarts_our_own_workers_and_only_clears_a_cluster_we_joined():
+    """Between stages our local cluster's workers are fresh processes (all a stage took
+    from the system goes back); the workers of a cluster reached by ``--scheduler`` are
+    someone else's: they keep running and only drop vat's cache."""
+    own = Workers(2, log=lambda *a: None)
+    try:
+        assert own.n == 2  # started
+        before = set(own.client.run(os.getpid).values())
+        own.forget()
+        after = set(own.client.run(os.getpid).values())
+        assert len(before) == len(after) == 2 and not before & after
+        assert own.map(_square, [(k,) for k in range(6)]) == [k * k for k in range(6)]
+    finally:
+        own.close()
+    cluster = dd.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0")
+    joined = Workers(scheduler=cluster.scheduler_address, log=lambda *a: None)
+    try:
+        assert joined.map(_cached, [(k,) for k in range(3)]) == [0, 1, 2]
+        before = set(joined.client.run(os.getpid).values())
+        joined.forget()
+        assert set(joined.client.run(os.getpid).values()) == before
+        assert sum(joined.client.run(_cache_size).values()) == 0
+    finally:
+        joined.close()
+        cluster.close()
+
+
+def _restart_that_times_out(*args, **kwargs):
+    raise TimeoutError("Waited for 2 worker(s) to reconnect after restarting but, after 60s, only 0 have returned")
+
+
+def test_a_restart_that_fails_or_loses_a_worker_gives_the_next_stage_a_new_cluster():
+    """A restart between stages that raises, or that brings back fewer workers than asked
+    for, is not trusted: the cluster is closed with one line, and the next stage's tasks run
+    on a new cluster of the full size instead of waiting on a broken one."""
+    lines = []
+    w = Workers(2, log=lines.append)
+    try:
+        assert w.map(_square, [(k,) for k in range(4)]) == [0, 1, 4, 9]
+        old = w.client.scheduler.address
+        w.client.restart = _restart_that_times_out
+        w.forget()
+        assert w.client is None and any("restarting the workers between stages failed (TimeoutError" in x for x in lines)
+        assert w.map(_square, [(k,) for k in range(6)]) == [k * k for k in range(6)]
+        assert w.client.scheduler.address != old and w.n == 2
+
+        lines.clear()
+        client, real_restart = w.client, w.client.restart
+
+        def restart_that_loses_one(**kw):
+            real_restart(**kw)
+            client.retire_workers(workers=list(client.scheduler_info()["workers"])[:1], close_workers=True)
+
+        client.restart = restart_that_loses_one
+        w.forget()
+        assert w.client is None and any("1 of 2 workers came back" in x for x in lines)
+        assert w.map(_square, [(k,) for k in range(3)]) == [0, 1, 4] and w.n == 2
+    finally:
+        w.close()
+
+
+def test_a_local_cluster_left_with_no_worker_stops_the_stage_with_one_line(monkeypatch):
+    """Tasks do not wait for ever on a cluster whose workers are all gone: after the
+    no-workers timeout the stage stops with one line naming it."""
+    from vat import parallel
+    monkeypatch.setattr(parallel, "NO_WORKERS_TIMEOUT_S", 2.0)
+    w = Workers(1, log=lambda *a: None)
+    try:
+        assert w.n == 1
+        w._cluster.scale(0)
+        t0 = time.time()
+        while w.client.scheduler_info()["workers"] and time.time() - t0 < 30:
+            time.sleep(0.1)
+        t0 = time.time()
+        with pytest.raises(VatError, match="no Dask worker was alive for 2 s") as e:
+            w.map(_square, [(1,)], label="tracks")
+        assert str(e.value).startswith("tracks") and time.time() - t0 < 30
+    finally:
+        w.close()
 
 
 def test_chunks_keep_order_and_cover_everything():

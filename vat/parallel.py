@@ -14,8 +14,14 @@ same task functions in the same order.
 
 A worker process that dies (killed, out of memory) is restarted by its nanny and Dask runs
 its tasks again elsewhere; a task that kills ``allowed-failures`` workers stops the stage
-with one line naming it.  Stages write their outputs only when every task is back, so a
+with one line naming it, and so does a local cluster left with no worker for
+``NO_WORKERS_TIMEOUT_S``.  Stages write their outputs only when every task is back, so a
 re-run resumes from the stage that stopped.
+
+Between stages the workers of our own local cluster are restarted (fresh processes): a
+process that has run a stage keeps most of what it took from the system, freed or not.  A
+restart that fails or leaves fewer workers than asked for is not trusted: the cluster is
+closed and the next stage starts a new one.
 """
 from __future__ import annotations
 
@@ -28,6 +34,13 @@ from .errors import VatError
 
 _CACHE: dict = {}
 _IN_TASK = False
+
+NO_WORKERS_TIMEOUT_S = 120.0
+"""How long a task of our local cluster may wait with no worker alive before it fails (the
+stage then stops with one line) instead of waiting for ever: far above a nanny's restart of a
+killed worker (about a second here)."""
+RESTART_TIMEOUT_S = 60.0
+"""How long the restart between stages may take before the cluster is replaced."""
 
 
 def task_threads() -> int:
@@ -132,9 +145,11 @@ class Workers:
             n = len(self.client.scheduler_info().get("workers", {}))
             self.log(f"parallel: connected to the Dask scheduler at {self.scheduler} ({n} workers)")
         else:
-            self._cluster = LocalCluster(n_workers=self.requested, threads_per_worker=1, processes=True,
-                                         dashboard_address=":0", silence_logs=logging.ERROR,
-                                         env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
+            import dask
+            with dask.config.set({"distributed.scheduler.no-workers-timeout": f"{NO_WORKERS_TIMEOUT_S}s"}):
+                self._cluster = LocalCluster(n_workers=self.requested, threads_per_worker=1, processes=True,
+                                             dashboard_address=":0", silence_logs=logging.ERROR,
+                                             env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
             self.client = Client(self._cluster)
             self.log(f"parallel: started a local Dask cluster, {self.requested} worker processes "
                      f"({time.time() - t0:.1f} s)")
@@ -186,7 +201,7 @@ class Workers:
             return out
         self._start()
         from dask.distributed import as_completed
-        from distributed.scheduler import KilledWorker
+        from distributed.scheduler import KilledWorker, NoValidWorkerError, NoWorkerError
         tag = f"{label.replace(' ', '-').replace(':', '')}-{os.urandom(4).hex()}"
         futures = [self.client.submit(_run_task, fn, it, pure=False, key=f"{tag}-{k}") for k, it in enumerate(items)]
         index = {f.key: k for k, f in enumerate(futures)}
@@ -205,6 +220,10 @@ class Workers:
             self.client.cancel(futures)
             raise VatError(label, f"a task killed its Dask worker again and again ({e.args[0] if e.args else e}); "
                                   "nothing was written for this stage, re-run to resume") from None
+        except (NoWorkerError, NoValidWorkerError):
+            self.client.cancel(futures)
+            raise VatError(label, f"no Dask worker was alive for {NO_WORKERS_TIMEOUT_S:.0f} s; "
+                                  "nothing was written for this stage, re-run to resume") from None
         except BaseException:
             self.client.cancel(futures)
             raise
@@ -214,19 +233,44 @@ class Workers:
 
     def forget(self) -> None:
         """Drop what the workers built for the last stage (ONNX sessions, the OCR engine, the
-        survey) so it does not stay in memory through the stages that follow."""
-        if self.client is not None:
+        survey) so it does not stay in memory through the stages that follow.  The workers
+        of our own local cluster are restarted (Dask's ``Client.restart``: fresh processes):
+        freed memory mostly stays with the process that freed it (``vat run`` on
+        ``thesis_sunny``, two workers: peak of all processes 1103 MB with ``_forget`` alone,
+        781 MB with restarts, the same models).  A restart that raises or brings back fewer
+        workers than asked for closes the cluster, and the next stage starts a new one.  A
+        cluster reached with ``--scheduler`` is someone's to manage: its workers only forget."""
+        if self.client is None:
+            return
+        if self._cluster is None:
             try:
                 self.client.run(_forget)
             except Exception:  # a worker that went away has nothing left to forget
                 pass
+            return
+        try:
+            self.client.restart(timeout=RESTART_TIMEOUT_S, wait_for_workers=True)
+            alive = len(self.client.scheduler_info().get("workers", {}))
+            why = None if alive >= self.requested else f"{alive} of {self.requested} workers came back"
+        except Exception as e:  # a timeout, a nanny that failed to start its worker
+            why = f"{type(e).__name__}: {e}".strip().rstrip(":")
+        if why is not None:
+            self.log(f"parallel: restarting the workers between stages failed ({why}); "
+                     "the next stage starts a new local cluster")
+            try:
+                self.close()
+            except Exception:
+                self.client = self._cluster = None
 
     def close(self):
-        if self.client is not None:
-            self.client.close()
-        if self._cluster is not None:
-            self._cluster.close()
+        client, cluster = self.client, self._cluster
         self.client = self._cluster = None
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            if cluster is not None:
+                cluster.close()
 
 
 def _progress(log, label, done, total, unit, t0):
