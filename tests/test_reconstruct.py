@@ -350,3 +350,36 @@ def test_sift_contrast_threshold_reaches_the_detector_and_colmaps_finds_more_on_
          for t in (0.04, colmaps)}
     assert n[0.04] > 0
     assert n[colmaps] > 1.3 * n[0.04], n
+
+
+def test_cross_track_pairs_pair_the_views_where_one_tracks_points_fall_in_the_others_box():
+    """Track A's points projected into each view of track B: where most fall inside B's box,
+    that view of B is paired with A's view looking most nearly the same way; a view of B
+    whose box misses A's points, and a track with under ten points, pair nothing."""
+    from types import SimpleNamespace
+    from vat.geometry import FisheyeCamera, make_T, transform_points
+    from vat.reconstruct.features import ImageData
+    from vat.reconstruct.matching import _cross_track_pairs
+    cam = FisheyeCamera(640, 480, 300.0, 300.0, 320.0, 240.0)
+    survey = SimpleNamespace(cameras={"c1": SimpleNamespace(camera=cam), "c2": SimpleNamespace(camera=cam)})
+    rng = np.random.default_rng(3)
+    wall = np.c_[rng.uniform(-1, 1, 40), rng.uniform(-0.5, 0.5, 40), np.full(40, 6.0)]  # a face 6 m ahead
+    images = []
+    for li, (cam_name, x) in enumerate([("c1", 0.0), ("c1", 0.3), ("c2", 0.1), ("c2", 0.4), ("c2", 0.2)]):
+        im = ImageData(li, li, cam_name, Path(f"{li}.png"))
+        im.cfw = make_T(np.eye(3), [-x, 0.0, 0.0])  # camera at (x, 0, 0) looking along +z
+        uv, _ = cam.project(transform_points(im.cfw, wall))
+        lo, hi = uv.min(axis=0) - 5, uv.max(axis=0) + 5
+        key = ("c1", 1) if cam_name == "c1" else ("c2", 7)
+        im.boxes[key] = np.r_[lo, hi] if li != 4 else np.array([0.0, 0.0, 20.0, 20.0])  # view 4's box is elsewhere
+        im.members[key] = np.arange(3)
+        images.append(im)
+    tracks = {("c1", 1): [0, 1], ("c2", 7): [2, 3, 4]}
+    pts = [(X, np.array([[0, 0], [1, 1]])) for X in wall]  # every point seen by track A's views
+    images[0].owners = {0: [("c1", 1)]}
+    images[1].owners = {1: [("c1", 1)]}
+    opts = {"cross_min_frac": 0.5, "cross_views": 1, "cross_max_angle_deg": 30.0}
+    pairs = _cross_track_pairs(images, tracks, pts, survey, opts)
+    # views 2 and 3 of B hold A's points; each pairs with A's view nearest in direction; view 4 does not
+    assert pairs == [(0, 2, ("c1", 1), ("c2", 7)), (1, 3, ("c1", 1), ("c2", 7))]
+    assert _cross_track_pairs(images, tracks, pts[:9], survey, opts) == []

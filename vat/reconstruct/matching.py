@@ -116,7 +116,7 @@ def _cross_track_pairs(images, tracks, pts, survey, opts):
     """Pairs of views of two different tracks that see the same points: track A's first-pass
     points projected into each view of track B (survey poses) must mostly fall inside B's
     box; each such view of B is paired with the views of A whose direction to those points
-    is closest."""
+    is closest.  Every track's points are projected into a view at once."""
     from ..geometry import transform_points
     pts_of = defaultdict(list)
     for X, obs in pts:
@@ -125,36 +125,45 @@ def _cross_track_pairs(images, tracks, pts, survey, opts):
             ks.update(owners(images[i]).get(int(f), ()))
         for k in ks:
             pts_of[k].append(X)
+    pts_of = {k: np.array(Xs) for k, Xs in pts_of.items() if len(Xs) >= 10}
+    if not pts_of:
+        return []
+    keys = list(pts_of)
+    X_all = np.concatenate([pts_of[k] for k in keys])
+    starts = np.cumsum([0] + [len(pts_of[k]) for k in keys])[:-1]
+    counts = np.array([len(pts_of[k]) for k in keys])
+    centre = {k: np.median(pts_of[k], axis=0) for k in keys}
+    dirs = {}
+    for k in keys:
+        d = np.array([centre[k] - invert_T(images[i].cfw)[:3, 3] for i in tracks[k]])
+        dirs[k] = d / np.linalg.norm(d, axis=1, keepdims=True)
     pairs = set()
     max_ang = math.cos(math.radians(opts["cross_max_angle_deg"]))
-    for ka, Xs in pts_of.items():
-        if len(Xs) < 10:
-            continue
-        X = np.array(Xs)
-        ca = np.median(X, axis=0)
-        views_a = tracks[ka]
-        dirs_a = np.array([ca - invert_T(images[i].cfw)[:3, 3] for i in views_a])
-        dirs_a /= np.linalg.norm(dirs_a, axis=1, keepdims=True)
-        for kb, views_b in tracks.items():
-            if kb == ka:
+    views_of = defaultdict(list)  # image -> the tracks with views there
+    for kb, views_b in tracks.items():
+        for j in views_b:
+            views_of[j].append(kb)
+    for j, kbs in views_of.items():
+        im = images[j]
+        P = transform_points(im.cfw, X_all)
+        uv, ok = survey.cameras[im.cam].camera.project(P)
+        ok &= P[:, 2] > 0
+        centre_j = invert_T(im.cfw)[:3, 3]
+        for kb in kbs:
+            b = im.boxes.get(kb)
+            if b is None:
                 continue
-            for j in views_b:
-                im = images[j]
-                cam = survey.cameras[im.cam].camera
-                P = transform_points(im.cfw, X)
-                uv, ok = cam.project(P)
-                ok &= P[:, 2] > 0
-                b = im.boxes.get(kb)
-                if b is None:
+            inside = ok & (uv[:, 0] >= b[0]) & (uv[:, 0] <= b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] <= b[3])
+            n_in = np.add.reduceat(inside.astype(np.int64), starts)
+            for a in np.nonzero(n_in >= 10)[0]:
+                ka = keys[a]
+                if ka == kb or n_in[a] / counts[a] < opts["cross_min_frac"]:
                     continue
-                inside = ok & (uv[:, 0] >= b[0]) & (uv[:, 0] <= b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] <= b[3])
-                if inside.mean() < opts["cross_min_frac"] or inside.sum() < 10:
-                    continue
-                d = ca - invert_T(im.cfw)[:3, 3]
+                d = centre[ka] - centre_j
                 d /= np.linalg.norm(d)
-                cosang = dirs_a @ d
-                order = np.argsort(-cosang)
-                for o in order[: int(opts["cross_views"])]:
+                cosang = dirs[ka] @ d
+                views_a = tracks[ka]
+                for o in np.argsort(-cosang)[: int(opts["cross_views"])]:
                     i = views_a[o]
                     if cosang[o] < max_ang or i == j:
                         continue
