@@ -56,6 +56,16 @@ def test_occluder_votes_hit_what_stands_in_front_of_the_dominant_face():
         assert (votes.get(i, 0) == 3) if k in ("car", "ground") else (votes.get(i, 0) == 0), (i, k)
 
 
+def test_the_occluder_planes_are_drawn_from_three_distinct_points_uniformly():
+    from collections import Counter
+    from vat.reconstruct.occluders import _distinct_triples
+    t = _distinct_triples(np.random.default_rng(0), 4, 24000)
+    assert ((t[:, 0] != t[:, 1]) & (t[:, 0] != t[:, 2]) & (t[:, 1] != t[:, 2])).all() and t.min() == 0 and t.max() == 3
+    counts = Counter(map(tuple, t.tolist()))
+    assert len(counts) == 24 and min(counts.values()) > 850 and max(counts.values()) < 1150  # 1000 each expected
+    assert sorted(_distinct_triples(np.random.default_rng(1), 3, 1)[0]) == [0, 1, 2]
+
+
 def test_sparse_model_opens_with_rig_and_survey_poses(tiny):
     import pycolmap
     ws, summary, _ = tiny

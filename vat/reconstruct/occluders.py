@@ -70,7 +70,7 @@ def _occluder_votes(pt_rows, centres, rel_tol=0.05, iters=200, min_points=8):
         V = np.array([r[1] for r in rows]) - centres[li]
         r = np.linalg.norm(V, axis=1)
         d = V / r[:, None]
-        s = np.stack([rng.choice(len(rows), 3, replace=False) for _ in range(iters)])
+        s = _distinct_triples(rng, len(rows), iters)
         A, b = d[s], 1.0 / r[s]
         ok = np.abs(np.linalg.det(A)) > 1e-9
         if not ok.any():
@@ -86,3 +86,17 @@ def _occluder_votes(pt_rows, centres, rel_tol=0.05, iters=200, min_points=8):
             if front[k]:
                 votes[p] += 1
     return votes, seen
+
+
+def _distinct_triples(rng, n: int, k: int) -> np.ndarray:
+    """``k`` draws of three distinct indices below ``n`` (each triple uniform over the
+    ordered triples), drawn at once: the second index from the ``n - 1`` others, the third
+    from the ``n - 2`` left (``n >= 3``)."""
+    a = rng.integers(0, n, k)
+    b = rng.integers(0, n - 1, k)
+    b += b >= a
+    c = rng.integers(0, n - 2, k)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c += c >= lo
+    c += c >= hi
+    return np.stack([a, b, c], axis=1)
