@@ -113,6 +113,40 @@ def test_net_output_contract():
     assert out.shape == (1, 5, 1600)
 
 
+def test_training_can_start_from_the_committed_onnx_model():
+    """``train --init vat/models/container_detector_lite0.onnx``: the weights come back from
+    the export (its BatchNorms folded into the convolutions), the recovered net is the
+    file's function under onnxruntime (checked inside, within 1e-4), and in train mode its
+    re-measured BatchNorm statistics give about the same heat map, so training resumes
+    from the committed model without its lost checkpoint."""
+    _train_extra()
+    import torch
+    from tools.detector.net import build_net
+    g = torch.Generator().manual_seed(0)
+    calib = [torch.rand(2, 3, 320, 576, generator=g) for _ in range(2)]
+    fresh = build_net(pretrained=False)
+    before = fresh.heat[-1].weight.detach().clone()
+    net = td.recover_from_onnx(fresh, MODEL, calib, (320, 576))
+    assert not torch.equal(net.heat[-1].weight, before)
+    x = calib[0]
+    with torch.no_grad():
+        ev = torch.sigmoid(net(x)[0])
+        net.train()
+        tr = torch.sigmoid(net(x)[0])
+    assert float((ev - tr).abs().max()) < 0.05
+
+
+def test_the_shipped_stage_7_model_is_recovered_by_the_same_code():
+    """The recovery is shared with ``tools/train_detector.py``'s ContainerNet: the default
+    detector (a multi-scale export) comes back as its file's function too."""
+    _train_extra()
+    import torch
+    g = torch.Generator().manual_seed(0)
+    net = td.net_from_onnx(ROOT / "vat" / "models" / "container_detector_448.onnx",
+                           [torch.rand(4, 3, 192, 320, generator=g) for _ in range(2)])
+    assert sum(p.numel() for p in net.parameters()) > 100_000
+
+
 def test_export_of_every_cell_keeps_neighbouring_peaks():
     """Exported with ``peaks=False`` every cell is a candidate with its own score (the
     sigmoid of its heat), so two containers whose centres fall in adjacent cells both reach

@@ -512,30 +512,51 @@ def onnxruntime_gap(dep, sess, x) -> tuple[float, float, int, int]:
 
 
 def _conv_bn_pairs(net):
-    """Every convolution of ``net`` with the BatchNorm that follows it in its Sequential
-    (None for the heads' last convolutions, which have a bias instead)."""
+    """Every convolution of ``net`` with the BatchNorm that normalises its output: the next
+    module registered after it, past its own submodules (a Sequential's next child, or the
+    next layer of a block such as EfficientNet's ``_expand_conv`` / ``_bn0``); None for a
+    convolution with a bias of its own (the heads' last ones)."""
     from torch import nn
+    mods = list(net.modules())
     pairs = {}
-    for mod in net.modules():
-        kids = list(mod.children()) if isinstance(mod, nn.Sequential) else []
-        for a, b in zip(kids, kids[1:] + [None]):
-            if isinstance(a, nn.Conv2d):
-                pairs[a] = b if isinstance(b, nn.BatchNorm2d) else None
+    for k, m in enumerate(mods):
+        if not isinstance(m, nn.Conv2d):
+            continue
+        if m.bias is not None:
+            pairs[m] = None
+            continue
+        inner = set(m.modules())
+        bn = next((n for n in mods[k + 1:] if n not in inner and not isinstance(n, nn.Sequential)), None)
+        if not isinstance(bn, nn.BatchNorm2d) or bn.num_features != m.out_channels:
+            raise SystemExit(f"train: a bias-free convolution of {m.out_channels} channels has no BatchNorm after it")
+        pairs[m] = bn
     return pairs
 
 
 def net_from_onnx(path, batches):
     """A trainable ContainerNet recovered from an exported model, so a fine-tune can start
-    from the shipped ``container_detector.onnx`` when no checkpoint is at hand.
+    from the shipped ``container_detector.onnx`` when no checkpoint is at hand (see
+    :func:`recover_from_onnx`)."""
+    import onnx
+    if "net.mean" not in {t.name for t in onnx.load(str(path)).graph.initializer}:
+        raise SystemExit(f"train: {path} is not a ContainerNet export (no net.mean)")
+    return recover_from_onnx(build_model(), path, batches, (SIM_CANVAS[1], SIM_CANVAS[0]))
+
+
+def recover_from_onnx(net, path, batches, probe_hw):
+    """``net`` (ContainerNet, or LiteDet from ``tools/detector``) given the weights of its
+    export ``path`` and returned in eval mode.
 
     The exporter folds each BatchNorm into its convolution (weight and bias).  The
-    convolutions get the exported weights (matched in execution order, shapes checked); each
-    BatchNorm is re-parameterised around the folded bias with running statistics measured on
-    ``batches`` (a list of (B, 3, H, W) tensors): in eval mode it passes the convolution's
-    output on plus the bias, exactly the exported function, and in train mode batch
-    normalisation gives about the same, so training resumes without a jolt.  A ``--flip``
-    export (metadata ``vat_flip_average``) runs the net twice; the first run's weights are
-    taken.  The recovered net is checked against the file under onnxruntime."""
+    convolutions get the exported weights (matched in execution order, on a ``probe_hw``
+    input, shapes checked); each BatchNorm is re-parameterised around the folded bias with
+    running statistics measured on ``batches`` (a list of (B, 3, H, W) tensors): in eval
+    mode it passes the convolution's output on plus the bias, exactly the exported function,
+    and in train mode batch normalisation gives about the same, so training resumes without
+    a jolt.  Other named weights of the export (ContainerNet's ``net.mean``, ``net.std``) are
+    copied by name.  A ``--flip`` export (metadata ``vat_flip_average``) runs the net twice;
+    the first run's weights are taken.  The recovered net is checked against the file under
+    onnxruntime."""
     import onnx
     import torch
     from onnx import numpy_helper
@@ -548,16 +569,16 @@ def net_from_onnx(path, batches):
     # The net runs once per scale, twice with --flip (the image, its mirror image), with the
     # same weights: the first run's are taken.
     nodes = nodes[:len(nodes) // ((1 + flip) * (1 + len(scales)))]
-    net = build_model().eval()
+    net = net.eval()
     pairs = _conv_bn_pairs(net)
     order = []
     hooks = [c.register_forward_hook(lambda mod, i, o: order.append(mod)) for c in pairs]
     with torch.no_grad():
-        net(torch.zeros(1, 3, SIM_CANVAS[1], SIM_CANVAS[0]))
+        net(torch.zeros(1, 3, *probe_hw))
     for h in hooks:
         h.remove()
-    if len(order) != len(nodes) or "net.mean" not in weights:
-        raise SystemExit(f"train: {path} is not a ContainerNet export ({len(nodes)} convolutions, expected {len(order)})")
+    if len(order) != len(nodes):
+        raise SystemExit(f"train: {path} does not fit this network ({len(nodes)} convolutions, expected {len(order)})")
     folded = {}
     with torch.no_grad():
         for conv, node in zip(order, nodes):
@@ -574,8 +595,9 @@ def net_from_onnx(path, batches):
             folded[conv] = torch.from_numpy(np.array(b))
             bn.running_mean.zero_(), bn.running_var.fill_(1.0)
             bn.weight.fill_(math.sqrt(1.0 + bn.eps)), bn.bias.copy_(folded[conv])
-        net.mean.copy_(torch.from_numpy(np.array(weights["net.mean"])))
-        net.std.copy_(torch.from_numpy(np.array(weights["net.std"])))
+        for name, buf in net.named_buffers():
+            if f"net.{name}" in weights and not name.endswith(("running_mean", "running_var", "num_batches_tracked")):
+                buf.copy_(torch.from_numpy(np.array(weights[f"net.{name}"])))
         # Running statistics of each convolution's output (eval mode: the exported function).
         sums = {c: [0.0, 0.0, 0] for c in folded}
 
@@ -601,7 +623,9 @@ def net_from_onnx(path, batches):
         sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
         shape = [v if isinstance(v, int) else INPUT for v in sess.get_inputs()[0].shape]  # dynamic axes: 320
         x = torch.rand(*shape, generator=torch.Generator().manual_seed(0))
-        worst, _, ties, _ = onnxruntime_gap(Exported.wrap(net, flip=flip, size=size, scales=scales).eval(), sess, x)
+        dep = Exported.wrap(net, flip=flip, size=size, scales=scales,
+                            peaks=meta.get("vat_peaks") != "every cell").eval()
+        worst, _, ties, _ = onnxruntime_gap(dep, sess, x)
         if worst > 1e-4 or ties:
             raise SystemExit(f"train: the net recovered from {path} differs from it under onnxruntime "
                              f"(scores by {worst:.1e}, {ties} peaks)")

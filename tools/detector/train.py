@@ -50,7 +50,15 @@ def cmd_train(a):
     rng = np.random.default_rng(td.SEED)
     net = build_net(pretrained=not a.init)
     start_step = 0
-    if a.init:
+    if a.init.endswith(".onnx"):  # the committed model: weights recovered, BatchNorm re-measured
+        calib = []
+        for _ in range(8):
+            imgs = [td.to_input(mix.sample("frame", rng)[0]) for _ in range(8)]
+            calib.append(torch.from_numpy(np.stack(imgs)))
+        net = td.recover_from_onnx(net, a.init, calib, (mix.frame[1], mix.frame[0]))
+        print(f"train: starting from {a.init} (weights recovered from the export, "
+              f"BatchNorm statistics measured on {8 * len(calib)} frames)", flush=True)
+    elif a.init:
         ck = torch.load(a.init, map_location="cpu")
         net.load_state_dict(ck["model"])
         print(f"train: starting from {a.init}", flush=True)
@@ -142,4 +150,6 @@ def add_args(t):
     t.add_argument("--ckpt-every", type=int, default=100)
     t.add_argument("--input", type=int, default=320, help="square input size (multiple of 64)")
     t.add_argument("--name", default="litedet")
-    t.add_argument("--init", default="", help="resume weights from this checkpoint (.pt)")
+    t.add_argument("--init", default="",
+                   help="resume weights from this checkpoint (.pt) or exported model (.onnx, e.g. the committed "
+                        "vat/models/container_detector_lite0.onnx: weights recovered, BatchNorm statistics re-measured)")
