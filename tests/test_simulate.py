@@ -189,10 +189,16 @@ def test_bundled_scenes_parse():
 
 
 # tiny.yaml's render as the simulator made it before the randomised-yard fields (issue #21):
-# the new fields default to the old look, so every file must stay byte-identical.  The
-# images' digest depends on OpenCV's JPEG encoder and NumPy's generators too: after an
-# upgrade of either, re-record it (and check the truth files did not change).
-TINY_IMAGES_SHA256 = "ea0ea508b7005af0244e21bf53cfbc87031b83ca7a10e3b64b0a1e9dfa97d738"
+# the new fields default to the old look, so every truth and survey file must stay
+# byte-identical and every image within a quarter of a grey level of its mean.  The means
+# depend on OpenCV's JPEG encoder and NumPy's generators too: after an upgrade of either,
+# re-record them (and check the truth files did not change).
+TINY_IMAGE_MEANS = [158.98, 157.8, 156.43, 153.35, 151.84, 149.68, 149.92, 148.57, 147.93, 146.86, 147.09, 146.68,
+                    138.18, 138.86, 139.28, 140.53, 142.06, 143.72, 136.14, 134.78, 133.73, 133.78, 133.1, 133.97,
+                    149.73, 148.38, 146.98, 145.53, 144.4, 144.05]
+"""Each image's mean decoded value, in name order.  The images' bytes are not compared: the
+same code renders them a few values apart on other processors (SIMD paths of the
+rasteriser and JPEG encoder), where the truth files stay byte-identical."""
 TINY_FILES_SHA256 = {  # first 16 hex digits of each file's SHA-256
     "survey/frames.csv": "62e15031eb8a6744", "survey/rig.yaml": "6fa2e5a737a82cf8",
     "truth/boxes.json": "a3b448c4ca78dd11", "truth/changes.json": "3255caf18b28ca59",
@@ -211,11 +217,9 @@ def test_tiny_renders_as_before(tiny_workspace):
     others = {str(p): hashlib.sha256((tiny_workspace / p).read_bytes()).hexdigest()[:16] for p in files
               if p not in images}
     assert others == TINY_FILES_SHA256
-    h = hashlib.sha256()
-    for p in images:
-        h.update(str(p).encode())
-        h.update(hashlib.sha256((tiny_workspace / p).read_bytes()).digest())
-    assert len(images) == 30 and h.hexdigest() == TINY_IMAGES_SHA256
+    import cv2
+    means = [float(cv2.imread(str(tiny_workspace / p)).mean()) for p in images]
+    assert len(images) == 30 and np.allclose(means, TINY_IMAGE_MEANS, atol=0.25), means
 
 
 def test_bundled_scenes_keep_the_default_look():
