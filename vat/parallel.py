@@ -258,9 +258,9 @@ class Workers:
             self.log(f"parallel: restarting the workers between stages failed ({why}); "
                      "the next stage starts a new local cluster")
             try:
-                self.close()
+                self.close()  # detaches the client and cluster first, so a failing close leaves us clean
             except Exception:
-                self.client = self._cluster = None
+                pass
 
     def close(self):
         client, cluster = self.client, self._cluster
