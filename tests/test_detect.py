@@ -243,6 +243,23 @@ def test_fixed_wide_input_fills_with_a_ring_frame(tmp_path):
     assert np.allclose(boxes[0], (np.array([258, 145, 318, 175]) - [3, 0, 3, 0]) * 1080 / 320, atol=0.01)
 
 
+def test_more_candidates_than_go_into_nms_keep_the_letterbox_offset(tmp_path):
+    """A model with more boxes above the threshold than ``MAX_CANDIDATES`` (a dense every-cell
+    export, a YOLO export on a busy photo): the best go into NMS and the boxes come back to
+    the image through the letterbox as any other's."""
+    from vat.detect import MAX_CANDIDATES
+    n = MAX_CANDIDATES + 500
+    rows = np.zeros((n, 5), np.float32)
+    rows[:, 0] = 20 + 40 * (np.arange(n) % 100)  # a grid of 40 px boxes in a 640 x 640 letterbox, far apart
+    rows[:, 1] = 20 + 40 * (np.arange(n) // 100) % 640
+    rows[:, 2:4] = 20
+    rows[:, 4] = np.linspace(0.99, 0.5, n)
+    rows[0] = [320, 320, 100, 50, 1.0]
+    model = _const_model(tmp_path / "dense.onnx", rows.T[None])
+    boxes, scores = Detector(DetectConfig(model=str(model)))(np.full((720, 1280, 3), 90, np.uint8))
+    assert scores[0] == pytest.approx(1.0) and np.allclose(boxes[0], [540, 310, 740, 410], atol=0.01)
+
+
 def test_wrong_shaped_models(tmp_path):
     model = _const_model(tmp_path / "rank2.onnx", np.zeros((5, 10), np.float32))
     with pytest.raises(VatError, match="rank2.onnx.*rank 3"):

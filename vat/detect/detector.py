@@ -163,8 +163,8 @@ class Detector:
             raise VatError(self.path, f"the model failed on a {blob.shape} input ({first[:200]})") from None
         boxes, scores = self.decode(out)
         if len(scores) > MAX_CANDIDATES:  # as YOLO's max_nms: only the best candidates go into NMS
-            top = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
-            boxes, scores = boxes[top], scores[top]
+            best = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
+            boxes, scores = boxes[best], scores[best]
         keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
         boxes, scores = boxes[keep], scores[keep]
         boxes = (boxes - np.array([left, top, left, top], np.float32)) / r
