@@ -136,6 +136,35 @@ def test_training_can_start_from_the_committed_onnx_model():
     assert float((ev - tr).abs().max()) < 0.05
 
 
+def test_a_stride_4_net_starts_as_the_stride_8_net_it_widens():
+    """``train --stride 4 --init X``: the stride-4 net given a stride-8 net's weights puts
+    out that net's heat map and box distances, each cell repeated over 2x2 (its new branch
+    adds nothing until trained), so the run goes on from the committed model; its targets
+    and the exported decoding follow the finer grid."""
+    _train_extra()
+    import torch
+    from tools.detector.net import build_net, widen_to_stride_4
+    g = torch.Generator().manual_seed(0)
+    net8 = td.recover_from_onnx(build_net(pretrained=False), MODEL, [torch.rand(2, 3, 320, 576, generator=g)],
+                                (320, 576))
+    net4 = widen_to_stride_4(net8, build_net(pretrained=False, stride=4)).eval()
+    x = torch.rand(1, 3, 192, 320, generator=g)
+    with torch.no_grad():
+        h8, d8 = net8(x)
+        h4, d4 = net4(x)
+        out = td.Exported.wrap(net4, peaks=False, stride=4).eval()(x)[0]
+    assert h4.shape == (1, 1, 48, 80) and d4.shape == (1, 4, 48, 80)
+    up = torch.nn.functional.interpolate
+    assert torch.allclose(h4, up(h8, scale_factor=2, mode="nearest"), atol=1e-5)
+    assert torch.allclose(d4, up(d8, scale_factor=2, mode="nearest"), atol=1e-4)
+    assert out.shape == (5, 48 * 80)
+    assert float(out[0].view(48, 80)[0, 1] - out[0].view(48, 80)[0, 0]) == pytest.approx(
+        4.0 - float(d4[0, 0, 0, 1] - d4[0, 0, 0, 0]) / 2 + float(d4[0, 2, 0, 1] - d4[0, 2, 0, 0]) / 2, abs=1e-3)
+    heat, ign, reg, regw = td.targets(np.array([[10, 10, 30, 22]], np.float32), np.zeros((0, 4), np.float32),
+                                      (320, 192), stride=4)
+    assert heat.shape == (1, 48, 80) and heat[0].argmax() == np.ravel_multi_index((4, 5), (48, 80))
+
+
 def test_the_shipped_stage_7_model_is_recovered_by_the_same_code():
     """The recovery is shared with ``tools/train_detector.py``'s ContainerNet: the default
     detector (a multi-scale export) comes back as its file's function too."""

@@ -429,10 +429,10 @@ def build_model():
     return Net()
 
 
-def grid_points(h, w, torch):
-    """Input-pixel coordinates of the stride-8 cells' centres."""
-    ys = (torch.arange(h, dtype=torch.float32) + 0.5) * STRIDE - 0.5
-    xs = (torch.arange(w, dtype=torch.float32) + 0.5) * STRIDE - 0.5
+def grid_points(h, w, torch, stride=STRIDE):
+    """Input-pixel coordinates of the heat map's cell centres (stride 8 unless told)."""
+    ys = (torch.arange(h, dtype=torch.float32) + 0.5) * stride - 0.5
+    xs = (torch.arange(w, dtype=torch.float32) + 0.5) * stride - 0.5
     return torch.meshgrid(ys, xs, indexing="ij")
 
 
@@ -440,7 +440,7 @@ class Exported:
     """The net plus decoding, as exported: (1, 5, N) rows cx, cy, w, h, score (YOLO layout)."""
 
     @staticmethod
-    def wrap(net, flip=False, size=0, scales=(), peaks=True):
+    def wrap(net, flip=False, size=0, scales=(), peaks=True, stride=STRIDE):
         """``flip``: also run the horizontally mirrored image and average the two heat maps
         and box distances (left and right swapped) before picking peaks.  ``peaks``: a cell
         is a candidate only where its score is the largest of its 3x3 neighbourhood
@@ -450,7 +450,8 @@ class Exported:
         (smaller square inputs, multiples of 64, for a fixed input ``size``): also run the
         image resized to each (bilinear), bring its heat map and box distances back to the
         input's stride-8 grid (bilinear; distances times size / scale) and average them in
-        too: multi-scale testing, peaks picked once from the average."""
+        too: multi-scale testing, peaks picked once from the average.  ``stride``: the heat
+        map's (8 for ContainerNet and LiteDet, 4 for LiteDet built with ``stride=4``)."""
         import torch
         from torch import nn
         import torch.nn.functional as F
@@ -481,8 +482,8 @@ class Exported:
                     heat, dist = heat / (1 + len(scales)), dist / (1 + len(scales))
                 score = heat * (F.max_pool2d(heat, 3, 1, 1) == heat).to(heat.dtype) if peaks else heat
                 h, w = grid
-                ys = (torch.arange(h, dtype=heat.dtype) + 0.5) * STRIDE - 0.5
-                xs = (torch.arange(w, dtype=heat.dtype) + 0.5) * STRIDE - 0.5
+                ys = (torch.arange(h, dtype=heat.dtype) + 0.5) * stride - 0.5
+                xs = (torch.arange(w, dtype=heat.dtype) + 0.5) * stride - 0.5
                 gy = ys.view(1, h, 1).expand(1, h, w)
                 gx = xs.view(1, 1, w).expand(1, h, w)
                 x0 = gx - dist[:, 0]
@@ -624,7 +625,8 @@ def recover_from_onnx(net, path, batches, probe_hw):
         shape = [v if isinstance(v, int) else INPUT for v in sess.get_inputs()[0].shape]  # dynamic axes: 320
         x = torch.rand(*shape, generator=torch.Generator().manual_seed(0))
         dep = Exported.wrap(net, flip=flip, size=size, scales=scales,
-                            peaks=meta.get("vat_peaks") != "every cell").eval()
+                            peaks=meta.get("vat_peaks") != "every cell",
+                            stride=int(meta.get("vat_stride", STRIDE))).eval()
         worst, _, ties, _ = onnxruntime_gap(dep, sess, x)
         if worst > 1e-4 or ties:
             raise SystemExit(f"train: the net recovered from {path} differs from it under onnxruntime "
@@ -736,34 +738,34 @@ def augment(img, boxes, ignore, base_scale, rng, crop=(CROP, CROP), jitter=(0.55
     return canvas, boxes.astype(np.float32), ignore.astype(np.float32)
 
 
-def targets(boxes, ignore, size, alpha=0.54, beta=0.54):
-    """``size``: (width, height) of the training image."""
-    """TTFNet targets at stride 8: Gaussian heat map (1, h, w), ignore mask, box targets
-    (4, h, w) x0 y0 x1 y1 and regression weights (h, w)."""
-    w, h = size[0] // STRIDE, size[1] // STRIDE
+def targets(boxes, ignore, size, alpha=0.54, beta=0.54, stride=STRIDE):
+    """TTFNet targets on the heat map's grid (stride 8 unless told) for a training image of
+    ``size`` (width, height): Gaussian heat map (1, h, w), ignore mask, box targets (4, h, w)
+    x0 y0 x1 y1 and regression weights (h, w)."""
+    w, h = size[0] // stride, size[1] // stride
     heat = np.zeros((h, w), np.float32)
     reg = np.zeros((4, h, w), np.float32)
     regw = np.zeros((h, w), np.float32)
     ign = np.zeros((h, w), np.float32)
     for b in ignore:
-        c0, r0 = int(max(b[0] // STRIDE, 0)), int(max(b[1] // STRIDE, 0))
-        c1, r1 = int(min(np.ceil(b[2] / STRIDE), w)), int(min(np.ceil(b[3] / STRIDE), h))
+        c0, r0 = int(max(b[0] // stride, 0)), int(max(b[1] // stride, 0))
+        c1, r1 = int(min(np.ceil(b[2] / stride), w)), int(min(np.ceil(b[3] / stride), h))
         ign[r0:r1, c0:c1] = 1
     order = np.argsort(-(boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1]))
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
     for k in order:
         x0, y0, x1, y1 = boxes[k]
         bw, bh = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
-        cx, cy = (x0 + x1) / 2 / STRIDE, (y0 + y1) / 2 / STRIDE
+        cx, cy = (x0 + x1) / 2 / stride, (y0 + y1) / 2 / stride
         ci, cj = min(int(cy), h - 1), min(int(cx), w - 1)
-        sx, sy = max(alpha * bw / 6 / STRIDE, 0.4), max(alpha * bh / 6 / STRIDE, 0.4)
+        sx, sy = max(alpha * bw / 6 / stride, 0.4), max(alpha * bh / 6 / stride, 0.4)
         g = np.exp(-((xs - cj) ** 2 / (2 * sx ** 2) + (ys - ci) ** 2 / (2 * sy ** 2)))
         heat = np.maximum(heat, g)
         ign[max(ci - 1, 0):ci + 2, max(cj - 1, 0):cj + 2] = 0
         # Regression area: the centre part of the box, weighted by a (narrower) Gaussian.
-        bx, by = max(beta * bw / 6 / STRIDE, 0.4), max(beta * bh / 6 / STRIDE, 0.4)
+        bx, by = max(beta * bw / 6 / stride, 0.4), max(beta * bh / 6 / stride, 0.4)
         gb = np.exp(-((xs - cj) ** 2 / (2 * bx ** 2) + (ys - ci) ** 2 / (2 * by ** 2)))
-        inside = (np.abs(xs - cj) <= max(beta * bw / 2 / STRIDE, 0.5)) & (np.abs(ys - ci) <= max(beta * bh / 2 / STRIDE, 0.5))
+        inside = (np.abs(xs - cj) <= max(beta * bw / 2 / stride, 0.5)) & (np.abs(ys - ci) <= max(beta * bh / 2 / stride, 0.5))
         gb = np.where(inside, gb, 0)
         gb[ci, cj] = max(gb[ci, cj], 1.0)
         sel = gb > 0
@@ -772,7 +774,7 @@ def targets(boxes, ignore, size, alpha=0.54, beta=0.54):
     return heat[None], ign[None], reg, regw
 
 
-def losses(heat_logit, dist, heat_t, ign, reg_t, regw, torch):
+def losses(heat_logit, dist, heat_t, ign, reg_t, regw, torch, stride=STRIDE):
     p = torch.sigmoid(heat_logit).clamp(1e-4, 1 - 1e-4)
     pos = (heat_t >= 1.0 - 1e-6).float()
     neg = (1 - pos) * (1 - ign)
@@ -781,7 +783,7 @@ def losses(heat_logit, dist, heat_t, ign, reg_t, regw, torch):
     n_pos = pos.sum().clamp(min=1.0)
     l_heat = (pos_l.sum() + neg_l.sum()) / n_pos
     B, _, h, w = dist.shape
-    gy, gx = grid_points(h, w, torch)
+    gy, gx = grid_points(h, w, torch, stride)
     px0, py0 = gx - dist[:, 0], gy - dist[:, 1]
     px1, py1 = gx + dist[:, 2], gy + dist[:, 3]
     tx0, ty0, tx1, ty1 = reg_t[:, 0], reg_t[:, 1], reg_t[:, 2], reg_t[:, 3]

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import td
 from .data import Mixer, training_photos
-from .net import build_net
+from .net import build_net, widen_to_stride_4
 
 FROZEN_BLOCKS = 3
 
@@ -39,6 +39,16 @@ def set_train(net, frozen):
         m.eval()
 
 
+def init_file_stride(path) -> int:
+    """The heat map's stride of a checkpoint (.pt) or export (.onnx, metadata ``vat_stride``)."""
+    if str(path).endswith(".onnx"):
+        import onnx
+        meta = {e.key: e.value for e in onnx.load(str(path)).metadata_props}
+        return int(meta.get("vat_stride", 8))
+    import torch
+    return int(torch.load(path, map_location="cpu").get("stride", 8))
+
+
 def cmd_train(a):
     import torch
     torch.manual_seed(td.SEED)
@@ -48,20 +58,30 @@ def cmd_train(a):
     print(f"train: {len(mix.sim.sim)} simulated views, {len(photos)} real photos "
           f"(held out: {len(held)}, every 5th by sorted name), {len(mix.crops.items)} real crops", flush=True)
     rng = np.random.default_rng(td.SEED)
-    net = build_net(pretrained=not a.init)
+    net = build_net(pretrained=not a.init, stride=a.stride)
     start_step = 0
+    if a.init:
+        init_stride = init_file_stride(a.init)
+        base = net if init_stride == a.stride else build_net(pretrained=False, stride=init_stride)
+        if init_stride > a.stride:
+            print(f"train: a stride-{a.stride} net from stride-{init_stride} weights (its stride-4 branch "
+                  "starts at zero)", flush=True)
+        elif init_stride < a.stride:
+            raise SystemExit(f"train: {a.init} is a stride-{init_stride} model; it cannot start a stride-{a.stride} one")
     if a.init.endswith(".onnx"):  # the committed model: weights recovered, BatchNorm re-measured
         calib = []
         for _ in range(8):
             imgs = [td.to_input(mix.sample("frame", rng)[0]) for _ in range(8)]
             calib.append(torch.from_numpy(np.stack(imgs)))
-        net = td.recover_from_onnx(net, a.init, calib, (mix.frame[1], mix.frame[0]))
+        base = td.recover_from_onnx(base, a.init, calib, (mix.frame[1], mix.frame[0]))
         print(f"train: starting from {a.init} (weights recovered from the export, "
               f"BatchNorm statistics measured on {8 * len(calib)} frames)", flush=True)
     elif a.init:
         ck = torch.load(a.init, map_location="cpu")
-        net.load_state_dict(ck["model"])
+        base.load_state_dict(ck["model"])
         print(f"train: starting from {a.init}", flush=True)
+    if a.init and base is not net:
+        net = widen_to_stride_4(base, net)
     frozen = freeze_early(net, a.frozen_blocks)
     bb = [p for n, p in net.named_parameters() if p.requires_grad and n.startswith("backbone.")]
     rest = [p for n, p in net.named_parameters() if p.requires_grad and not n.startswith("backbone.")]
@@ -91,11 +111,12 @@ def cmd_train(a):
         imgs, hts, igs, rts, rws = [], [], [], [], []
         for _ in range(bsz):
             img, boxes, ignore, _ = mix.sample(shape, rng)
-            ht, ig, rt, rw = td.targets(boxes, ignore, canvas)
+            ht, ig, rt, rw = td.targets(boxes, ignore, canvas, stride=a.stride)
             imgs.append(td.to_input(img))
             hts.append(ht), igs.append(ig), rts.append(rt), rws.append(rw)
         heat, dist = net(torch.from_numpy(np.stack(imgs)))
-        l_heat, l_box = td.losses(heat, dist, *(torch.from_numpy(np.stack(v)) for v in (hts, igs, rts, rws)), torch)
+        l_heat, l_box = td.losses(heat, dist, *(torch.from_numpy(np.stack(v)) for v in (hts, igs, rts, rws)), torch,
+                                  stride=a.stride)
         loss = l_heat + a.box_weight * l_box
         opt.zero_grad()
         loss.backward()
@@ -116,16 +137,16 @@ def cmd_train(a):
             if len(mix.sim.sim) != n0:
                 print(f"train: {len(mix.sim.sim)} simulated views now", flush=True)
         if step % a.ckpt_every == 0:
-            torch.save({"model": net.state_dict(), "step": step, "seen": seen}, ckpt)
-            torch.save({"model": net.state_dict(), "step": step, "seen": seen}, ckpt.with_name(f"{a.name}_s{step}.pt"))
-    info = {"init": a.init, "input": a.input, "steps": step,
+            torch.save({"model": net.state_dict(), "step": step, "seen": seen, "stride": a.stride}, ckpt)
+            torch.save({"model": net.state_dict(), "step": step, "seen": seen, "stride": a.stride}, ckpt.with_name(f"{a.name}_s{step}.pt"))
+    info = {"init": a.init, "input": a.input, "stride": a.stride, "steps": step,
             "schedule": f"{a.steps} steps" if a.steps else f"{a.minutes} min", "samples": seen,
             "minutes": (time.time() - t0) / 60,
             "batch": a.batch, "square_frac": a.square_frac, "sim_views": len(mix.sim.sim), "photos_train": len(photos),
             "photos_held_out": len(held), "params": n_params, "trained_params": n_train, "lr": a.lr,
             "backbone_lr_mult": a.backbone_lr_mult, "frozen_blocks": a.frozen_blocks,
             "undistort_prob": a.undistort_prob, "kinds": mix.counts, "seed": td.SEED}
-    torch.save({"model": net.state_dict(), "step": step, "seen": seen, "info": info}, ckpt)
+    torch.save({"model": net.state_dict(), "step": step, "seen": seen, "stride": a.stride, "info": info}, ckpt)
     Path(a.cache, f"{a.name}_info.json").write_text(json.dumps(info, indent=1))
     print(f"train: done, {step} steps, {seen} samples in {info['minutes']:.1f} min -> {ckpt}; kinds {mix.counts}", flush=True)
 
@@ -150,6 +171,9 @@ def add_args(t):
     t.add_argument("--ckpt-every", type=int, default=100)
     t.add_argument("--input", type=int, default=320, help="square input size (multiple of 64)")
     t.add_argument("--name", default="litedet")
+    t.add_argument("--stride", type=int, choices=(8, 4), default=8,
+                   help="the heat map's stride: 4 adds a stride-4 level (crowded, distant containers); a stride-8 "
+                        "--init starts it with the new level adding nothing")
     t.add_argument("--init", default="",
                    help="resume weights from this checkpoint (.pt) or exported model (.onnx, e.g. the committed "
                         "vat/models/container_detector_lite0.onnx: weights recovered, BatchNorm statistics re-measured)")
