@@ -73,6 +73,9 @@ def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
     readings = ident._read_track_codes(survey, "ws", areas, IdentifyConfig(), ident.Workers.here(), log=lambda *a: None)
     assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 4, "differ": 4, "one": 4}
     assert [len(readings[name]) for name in script] == [2, 4, 4, 4]
+    # each track's readings in its boxes' order, biggest first, though a pass reads two boxes a track at once
+    assert [[r[0]["code"] if r else None for r in readings[name]] for name in script] == \
+        [script["agree"][:2], script["empty"], script["differ"], script["one"]]
 
 
 class _Box(tuple):

@@ -161,35 +161,45 @@ def search_tags_chunk(workspace: str, images: list, cfg: IdentifyConfig) -> list
 
 
 def _read_track_codes(survey, workspace, areas, cfg, workers, log) -> dict[str, list]:
-    """OCR of each track's largest boxes (at most ``OCR_FRAMES_PER_TRACK``), biggest first,
-    in rounds over all tracks.  A track stops after two boxes when they agree on a code
-    (firm: a code read in two frames); otherwise it goes on to its third and fourth box
-    (a code is often legible only in some views: on the thesis survey B2's code was read
-    in its third and fourth boxes only)."""
+    """OCR of each track's largest boxes (at most ``OCR_FRAMES_PER_TRACK``), biggest first.
+    A track stops after two boxes when they agree on a code (firm: a code read in two
+    frames); otherwise it goes on to its third and fourth box (a code is often legible only
+    in some views: on the thesis survey B2's code was read in its third and fourth boxes
+    only).  So the boxes are read in two passes, each one map over the workers: every
+    track's first and second boxes, then the third and fourth of the tracks not firm.  In a
+    pass an image is decoded once for all the boxes it holds, and the images go out biggest
+    boxes first, so the pass does not end waiting for one large crop."""
     todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]
                    if _may_hold_code(box, survey.cameras[cam].camera.height, cfg.min_code_char_px)]
             for name, lst in areas.items()}
     todo = {name: boxes for name, boxes in todo.items() if boxes}
     readings: dict[str, list] = defaultdict(list)
-    firm: set[str] = set()  # tracks whose first two boxes agree on a code
     t0, n_read = time.time(), 0
-    for rnd in range(OCR_FRAMES_PER_TRACK):
-        if rnd == 2:
-            firm = {name for name, rs in readings.items()
-                    if len(rs) == 2 and {r["code"] for r in rs[0]} & {r["code"] for r in rs[1]}}
-        jobs = [(boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2])
-                for name, boxes in todo.items() if rnd < len(boxes) and name not in firm]
-        jobs.sort(key=lambda j: (j[0], j[1]))
+    for first in range(0, OCR_FRAMES_PER_TRACK, 2):
+        rounds = range(first, min(first + 2, OCR_FRAMES_PER_TRACK))
+        firm = set() if first < 2 else {  # tracks whose first two boxes agree on a code
+            name for name, rs in readings.items() if len(rs) == 2 and {r["code"] for r in rs[0]} & {r["code"] for r in rs[1]}}
+        jobs = {rnd: sorted(((boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2])
+                             for name, boxes in todo.items() if rnd < len(boxes) and name not in firm),
+                            key=lambda j: (j[0], j[1]))
+                for rnd in rounds}
         per_image = defaultdict(list)  # one task per image: the image is decoded once for its boxes
-        for fi, cam, name, box in jobs:
-            per_image[(fi, cam)].append((name, box))
-        keys = sorted(per_image)
+        for rnd in rounds:
+            for fi, cam, name, box in jobs[rnd]:
+                per_image[(fi, cam)].append((name, box))
+        cost = {k: sum((b[2] - b[0]) * (b[3] - b[1]) for _, b in v) for k, v in per_image.items()}
+        keys = sorted(per_image, key=lambda k: (-cost[k], k))
         tasks = [(workspace, [(fi, cam, per_image[(fi, cam)]) for fi, cam in part], cfg.box_margin)
                  for part in chunks(keys, max(1, -(-len(keys) // OCR_IMAGES_PER_TASK)))]
-        for part in workers.map(read_codes_chunk, tasks, f"identify: OCR round {rnd + 1}",
-                                    sizes=[sum(len(b) for _, _, b in t[1]) for t in tasks], unit="boxes"):
-            for name, found in part:
-                readings[name].append(found)
+        got = {}
+        for t, part in zip(tasks, workers.map(read_codes_chunk, tasks, f"identify: OCR of boxes {first + 1} and "
+                                              f"{first + 2} of each track", sizes=[sum(len(b) for _, _, b in t[1])
+                                                                                   for t in tasks], unit="boxes")):
+            for (fi, cam, name), (_, found) in zip(((fi, cam, name) for fi, cam, bs in t[1] for name, _ in bs), part):
+                got[(name, fi, cam)] = found
+        for rnd in rounds:  # each track's readings biggest box first, as the rounds read them
+            for fi, cam, name, _ in jobs[rnd]:
+                readings[name].append(got[(name, fi, cam)])
                 n_read += 1
     log(f"identify: OCR read {n_read} track boxes of {len(todo)} tracks in {time.time() - t0:.0f} s")
     return readings
