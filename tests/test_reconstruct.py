@@ -393,3 +393,34 @@ def test_cross_track_pairs_pair_the_views_where_one_tracks_points_fall_in_the_ot
     # views 2 and 3 of B hold A's points; each pairs with A's view nearest in direction; view 4 does not
     assert pairs == [(0, 2, ("c1", 1), ("c2", 7)), (1, 3, ("c1", 1), ("c2", 7))]
     assert _cross_track_pairs(images, tracks, pts[:9], survey, opts) == []
+
+
+def test_triangulation_keeps_one_observation_per_image_and_drops_far_points():
+    """Each feature track: the point from pycolmap's RANSAC under the fixed poses, then in
+    each image only the observation closest to the point's projection (a second feature
+    3 px off is dropped), and a point farther than ``max_depth_m`` from every camera is
+    left out."""
+    import pycolmap
+    from vat.geometry import make_T
+    from vat.reconstruct.features import ImageData
+    from vat.reconstruct.triangulate import triangulate
+    cam = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[400.0, 400.0, 320.0, 240.0])
+    near, far = np.array([0.2, -0.1, 6.0]), np.array([0.0, 0.5, 18.0])
+    images, rigid, centres = [], [], []
+    for li, x in enumerate((-1.0, 0.0, 1.0)):
+        im = ImageData(li, li, "c1", Path(f"{li}.png"))
+        im.cfw = make_T(np.eye(3), [-x, 0.0, 0.0])
+        uv = [np.asarray(cam.img_from_cam(im.cfw[:3, :3] @ X + im.cfw[:3, 3])).reshape(2) - 0.5 for X in (near, far)]
+        im.xy = np.array(uv + [uv[0] + [3.0, 0.0]])  # features: the near point, the far point, the near one 3 px off
+        images.append(im)
+        rigid.append(pycolmap.Rigid3d(im.cfw[:3, :]))
+        centres.append([x, 0.0, 0.0])
+    comps = [np.array([[0, 0], [1, 0], [1, 2], [2, 0]]), np.array([[0, 1], [1, 1], [2, 1]])]
+    opts = {"tri_max_error_px": 4.0, "max_depth_m": 15.0}
+    pts = triangulate(images, comps, {"c1": cam}, rigid, np.array(centres), ReconstructConfig(), opts, log=lambda *a: None)
+    assert len(pts) == 1
+    X, obs = pts[0]
+    assert np.allclose(X, near, atol=0.05) and obs.tolist() == [[0, 0], [1, 0], [2, 0]]
+    opts["max_depth_m"] = 25.0
+    assert len(triangulate(images, comps, {"c1": cam}, rigid, np.array(centres), ReconstructConfig(), opts,
+                           log=lambda *a: None)) == 2

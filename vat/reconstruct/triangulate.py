@@ -35,16 +35,14 @@ def build_feature_tracks(images, matches):
     return out
 
 
-def _tri_angle_max(centres, X):
-    """Largest angle (radians) between the rays from the camera centres to X."""
-    v = centres - X
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    c = np.clip(v @ v.T, -1, 1)
-    return float(np.arccos(c.min()))
-
-
 def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print):
-    """Triangulate every feature track; returns list of (xyz, obs array (k, 2))."""
+    """Triangulate every feature track; returns list of (xyz, obs array (k, 2)).
+
+    Each track's point and inliers come from ``pycolmap.estimate_triangulation`` (RANSAC
+    under the fixed poses); what follows is done on every track's inliers at once: one
+    observation per image (the closest to the projection of the point), at least two
+    images, a largest angle between their rays of ``cfg.min_tri_angle_deg`` or more, and
+    the nearest camera within ``opts["max_depth_m"]``."""
     import pycolmap
     o = pycolmap.EstimateTriangulationOptions()
     o.min_tri_angle = math.radians(cfg.min_tri_angle_deg)
@@ -52,35 +50,63 @@ def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print)
     o.ransac.max_error = float(opts["tri_max_error_px"])
     o.ransac.random_seed = 0
     min_angle = math.radians(cfg.min_tri_angle_deg)
-    out = []
+    if not comps:
+        return []
+    offs = np.cumsum([0] + [len(im.xy) for im in images])
+    xy = np.concatenate([im.xy for im in images]) + 0.5  # COLMAP pixel convention
+    cams = [pc_cameras[im.cam] for im in images]
+    Xs, kept = [], []
     t0 = time.perf_counter()
     for k, obs in enumerate(comps):
-        pts = np.array([images[i].xy[f] for i, f in obs]) + 0.5  # COLMAP pixel convention
-        res = pycolmap.estimate_triangulation(pts, [rigid[i] for i, _ in obs],
-                                              [pc_cameras[images[i].cam] for i, _ in obs], o)
+        ii = obs[:, 0]
+        res = pycolmap.estimate_triangulation(xy[offs[ii] + obs[:, 1]], [rigid[i] for i in ii], [cams[i] for i in ii], o)
         if (k + 1) % 20000 == 0:
             log(f"reconstruct: triangulated {k + 1}/{len(comps)} feature tracks, {time.perf_counter() - t0:.1f} s")
         if res is None:
             continue
-        X = np.asarray(res["xyz"], float).reshape(3)
         inl = np.asarray(res["inliers"], bool)
-        obs_in = obs[inl]
-        if len(obs_in) < 2:
+        if inl.sum() < 2:
             continue
-        # one observation per image: the closest to the projection of X
-        best = {}
-        for (i, f), p in zip(obs_in, pts[inl]):
-            cam = pc_cameras[images[i].cam]
-            uv = cam.img_from_cam(rigid[i] * X)
-            e = float(np.linalg.norm(np.asarray(uv).reshape(2) - p))
-            if i not in best or e < best[i][1]:
-                best[i] = (f, e)
-        if len(best) < 2:
+        Xs.append(np.asarray(res["xyz"], float).reshape(3))
+        kept.append(obs[inl])
+    if not Xs:
+        return []
+    X = np.array(Xs)
+    obs = np.concatenate(kept)
+    point = np.repeat(np.arange(len(kept)), [len(k) for k in kept])
+    img = obs[:, 0]
+    # Each inlier's reprojection error: the points moved into their cameras image by image,
+    # projected camera model by camera model.
+    err = np.full(len(obs), np.inf)
+    by_img = np.argsort(img, kind="stable")
+    bounds = np.flatnonzero(np.diff(img[by_img])) + 1
+    P = np.empty((len(obs), 3))
+    for rows in np.split(by_img, bounds):
+        P[rows] = rigid[img[rows[0]]] * X[point[rows]]
+    cam_of = np.array([images[i].cam for i in img])
+    for c in np.unique(cam_of):
+        rows = np.flatnonzero(cam_of == c)
+        uv = np.asarray(pc_cameras[c].img_from_cam(P[rows]), float).reshape(-1, 2)
+        err[rows] = np.linalg.norm(uv - xy[offs[img[rows]] + obs[rows, 1]], axis=1)
+    err[~np.isfinite(err)] = np.inf
+    # One observation per (point, image): the smallest error, the first of equals.
+    order = np.lexsort((np.arange(len(obs)), err, img, point))
+    first = np.ones(len(order), bool)
+    first[1:] = (point[order][1:] != point[order][:-1]) | (img[order][1:] != img[order][:-1])
+    sel = order[first]  # by point, then image
+    starts = np.flatnonzero(np.r_[True, point[sel][1:] != point[sel][:-1]])
+    counts = np.diff(np.r_[starts, len(sel)])
+    rays = centres[img[sel]] - X[point[sel]]
+    dist = np.linalg.norm(rays, axis=1)
+    rays /= dist[:, None]
+    near = np.minimum.reduceat(dist, starts)
+    out = []
+    for s, n, d in zip(starts, counts, near):
+        if n < 2:
             continue
-        ids = np.array(sorted(best))
-        if _tri_angle_max(centres[ids], X) < min_angle:
+        v = rays[s:s + n]
+        if float(np.arccos(np.clip(v @ v.T, -1, 1).min())) < min_angle or d > opts["max_depth_m"]:
             continue
-        if np.min(np.linalg.norm(centres[ids] - X, axis=1)) > opts["max_depth_m"]:
-            continue
-        out.append((X, np.array([(i, best[i][0]) for i in ids])))
+        rows = sel[s:s + n]
+        out.append((X[point[rows[0]]], obs[rows]))
     return out
