@@ -424,3 +424,15 @@ def test_triangulation_keeps_one_observation_per_image_and_drops_far_points():
     opts["max_depth_m"] = 25.0
     assert len(triangulate(images, comps, {"c1": cam}, rigid, np.array(centres), ReconstructConfig(), opts,
                            log=lambda *a: None)) == 2
+
+
+def test_feature_tracks_are_the_match_graphs_connected_components():
+    """Matches a-b and b-c chain one feature over three images into one track; a pair
+    matched alone is a track of two; each track lists (image, feature) by image."""
+    from types import SimpleNamespace
+    from vat.reconstruct.triangulate import build_feature_tracks
+    images = [SimpleNamespace(xy=np.zeros((n, 2))) for n in (4, 3, 5)]
+    matches = {(0, 1): np.array([[2, 0], [3, 2]]), (1, 2): np.array([[0, 4]]), (0, 2): np.array([[1, 1]])}
+    tracks = sorted(t.tolist() for t in build_feature_tracks(images, matches))
+    assert tracks == [[[0, 1], [2, 1]], [[0, 2], [1, 0], [2, 4]], [[0, 3], [1, 2]]]
+    assert build_feature_tracks(images, {}) == []

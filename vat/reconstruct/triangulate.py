@@ -1,36 +1,42 @@
-"""Step 3, triangulation: matches joined into feature tracks (union-find), each
-triangulated with ``pycolmap.estimate_triangulation`` under the fixed poses."""
+"""Step 3, triangulation: matches joined into feature tracks (the match graph's connected
+components), each triangulated with ``pycolmap.estimate_triangulation`` under the fixed
+poses."""
 from __future__ import annotations
 
 import math
 import time
-from collections import defaultdict
 
 import numpy as np
 
-from ..unionfind import UnionFind
-
 
 def build_feature_tracks(images, matches):
-    """Connected components of the match graph: list of arrays of (image list index, feature)."""
+    """Connected components of the match graph: list of arrays of (image list index,
+    feature), each sorted by image then feature, in the order a union-find over the
+    matches, read back through the set of matched features, gives them (kept so that the
+    points come out in the same order as they always have)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     offs = np.cumsum([0] + [len(im.xy) for im in images])
-    uf = UnionFind(int(offs[-1]))
-    used = set()
-    for (a, b), m in matches.items():
-        for f1, f2 in m:
-            g1, g2 = offs[a] + f1, offs[b] + f2
-            uf.union(g1, g2)
-            used.add(g1)
-            used.add(g2)
-    comps = defaultdict(list)
-    for g in used:
-        comps[uf.find(g)].append(g)
+    if not matches:
+        return []
+    ends = np.concatenate([np.stack([offs[a] + m[:, 0], offs[b] + m[:, 1]], axis=1)
+                           for (a, b), m in matches.items() if len(m)]).astype(np.int64)
+    n = int(offs[-1])
+    graph = coo_matrix((np.ones(len(ends), np.int8), (ends[:, 0], ends[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    used = np.fromiter(set(ends.ravel().tolist()), np.int64)  # a set's order, as the matched features were added
+    _, first = np.unique(label[used], return_index=True)
+    order = label[used[np.sort(first)]]  # components by first appearance in that order
+    members = np.unique(ends)  # every matched feature, sorted
+    by_label = members[np.argsort(label[members], kind="stable")]
+    bounds = np.searchsorted(label[by_label], order)
+    sizes = np.bincount(label[members], minlength=label.max() + 1)[order]
     img_of = np.repeat(np.arange(len(images)), np.diff(offs))
     out = []
-    for members in comps.values():
-        if len(members) < 2:
+    for s, k in zip(bounds, sizes):
+        if k < 2:
             continue
-        g = np.array(sorted(members))
+        g = by_label[s:s + k]
         out.append(np.stack([img_of[g], g - offs[img_of[g]]], axis=1))
     return out
 
