@@ -131,6 +131,26 @@ def test_a_restart_that_fails_or_loses_a_worker_gives_the_next_stage_a_new_clust
         w.close()
 
 
+def test_a_restart_whose_workers_run_no_task_gives_the_next_stage_a_new_cluster(monkeypatch):
+    """Workers that are back after a restart but do not run a first task within
+    ``RESTART_TIMEOUT_S`` (here the check's task is made to hang) fail the restart: the
+    cluster is closed with one line and the next stage runs on a new one."""
+    from vat import parallel
+    monkeypatch.setattr(parallel, "RESTART_TIMEOUT_S", 3.0)
+    lines = []
+    w = Workers(1, log=lines.append)
+    try:
+        assert w.map(_square, [(2,)]) == [4]
+        old, client = w.client.scheduler.address, w.client
+        real_submit = client.submit
+        client.submit = lambda fn, *a, **kw: real_submit(time.sleep, 30, pure=False)  # a task that does not come back
+        w.forget()
+        assert w.client is None and any("restarting the workers between stages failed (TimeoutError" in x for x in lines)
+        assert w.map(_square, [(k,) for k in range(3)]) == [0, 1, 4] and w.client.scheduler.address != old
+    finally:
+        w.close()
+
+
 def test_a_local_cluster_left_with_no_worker_stops_the_stage_with_one_line(monkeypatch):
     """Tasks do not wait for ever on a cluster whose workers are all gone: after the
     no-workers timeout the stage stops with one line naming it."""

@@ -237,8 +237,9 @@ class Workers:
         of our own local cluster are restarted (Dask's ``Client.restart``: fresh processes):
         freed memory mostly stays with the process that freed it (``vat run`` on
         ``thesis_sunny``, two workers: peak of all processes 1103 MB with ``_forget`` alone,
-        781 MB with restarts, the same models).  A restart that raises or brings back fewer
-        workers than asked for closes the cluster, and the next stage starts a new one.  A
+        781 MB with restarts, the same models).  A restart that raises, brings back fewer
+        workers than asked for, or whose workers do not run a first task within
+        ``RESTART_TIMEOUT_S`` closes the cluster, and the next stage starts a new one.  A
         cluster reached with ``--scheduler`` is someone's to manage: its workers only forget."""
         if self.client is None:
             return
@@ -252,6 +253,8 @@ class Workers:
             self.client.restart(timeout=RESTART_TIMEOUT_S, wait_for_workers=True)
             alive = len(self.client.scheduler_info().get("workers", {}))
             why = None if alive >= self.requested else f"{alive} of {self.requested} workers came back"
+            if why is None:  # registered is not yet running: a task must come back (seen on a loaded machine)
+                self.client.submit(os.getpid, pure=False).result(timeout=RESTART_TIMEOUT_S)
         except Exception as e:  # a timeout, a nanny that failed to start its worker
             why = f"{type(e).__name__}: {e}".strip().rstrip(":")
         if why is not None:

@@ -3,7 +3,7 @@
 One idea per module:
 
 * :mod:`.backbone`    EfficientNet-Lite0 with the packaged ImageNet weights, three feature taps
-* :mod:`.net`         the neck (FPN to stride 8) and TTFNet-style heads
+* :mod:`.net`         the neck (FPN to stride 8; a stride-4 level with ``--stride 4``) and TTFNet-style heads
 * :mod:`.photometric` strong photometric augmentation
 * :mod:`.fisheye`     real photos warped through the Spot CAM+ fisheye model
 * :mod:`.paste`       copy-paste between real photos and simulated views
