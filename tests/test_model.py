@@ -438,6 +438,47 @@ def test_box_views_cost_is_the_mean_one_minus_iou_over_the_views():
     assert _BoxViews([]).cost(corners) == 0.0
 
 
+def test_box_views_cost_many_candidates_at_once_as_each_alone():
+    """``_BoxViews.costs`` over a batch (mixed faces, occluders, more candidates than a block
+    holds) gives each candidate the number ``cost`` gives it alone, bit for bit."""
+    import vat.model.cuboid as C
+    rng = np.random.default_rng(11)
+    t = track(rng, "c1:1", (9.0, -6.0), 0.2, "40ft", "c3")
+    views = C._BoxViews(t.observations)
+    centres = np.array([9.0, -6.0]) + rng.normal(0, 1.5, (23, 2))
+    corners = np.array([box_corners([x, y, 0.0], SIZE_CLASSES["40ft"], 0.2) for x, y in centres])
+    faces = [(None, (1, 2), (3, 0))[i % 3] for i in range(len(corners))]
+    occ = [C.Occluder((9.0, -3.2), 0.2, SIZE_CLASSES["20ft"], 0.0), C.Occluder((3.0, -6.5), 0.2, SIZE_CLASSES["20ft"], 0.0)]
+    for occluders in (None, occ):
+        alone = [views.cost(c, occluders, f) for c, f in zip(corners, faces)]
+        assert len(set(alone)) > 10  # the candidates differ
+        assert views.costs(corners, occluders, faces).tolist() == alone
+    old = C.COST_BLOCK
+    try:
+        C.COST_BLOCK = 1  # one candidate a block
+        assert views.costs(corners, occ, faces).tolist() == [views.cost(c, occ, f) for c, f in zip(corners, faces)]
+    finally:
+        C.COST_BLOCK = old
+
+
+def test_point_distances_and_end_faces_for_many_centres_at_once():
+    from vat.model.cuboid import _seen_through, _surface_distance, _to_seen_wall, end_face, end_faces
+    rng = np.random.default_rng(12)
+    # a wall of points across x = 3: an end wall of boxes centred near x = 0, a side of others
+    xyz = np.c_[3 + rng.normal(0, 0.02, 300), rng.uniform(-1.2, 1.2, 300), rng.uniform(0, 2.5, 300)]
+    eye = rng.uniform(-9, 9, (6, 2))
+    centres = np.r_[rng.normal(0, 0.2, (9, 2)), np.c_[rng.normal(3, 0.3, 8), rng.normal(1.5, 0.3, 8)]]
+    size = SIZE_CLASSES["20ft"]
+    many = _surface_distance(xyz, centres, 0.3, *size, 0.0)
+    assert many.shape == (17, 300)
+    for i, c in enumerate(centres):
+        assert (many[i] == _surface_distance(xyz, c, 0.3, *size, 0.0)).all()
+        assert (_seen_through(xyz, eye, centres, 0.3, size)[i] == _seen_through(xyz, eye, c, 0.3, size)).all()
+        assert (_to_seen_wall(xyz, eye, centres, 0.3, size)[i] == _to_seen_wall(xyz, eye, c, 0.3, size)).all()
+    assert end_faces(xyz, centres, 0.3, size) == [end_face(xyz, c, 0.3, size) for c in centres]
+    assert len(set(end_faces(xyz, centres, 0.3, size))) > 1
+
+
 def test_the_model_reaches_bound_the_largest_container():
     """The culling radii must exceed what two of the largest ISO 668 containers can span."""
     from vat.iso6346 import SIZE_CLASSES

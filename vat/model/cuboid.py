@@ -67,11 +67,12 @@ def estimate_yaw(xy: np.ndarray, bin_m: float = 0.05) -> float:
 
 
 def _surface_distance(xyz, centre_xy, yaw, L, W, H, ground_z):
-    """Distance of points to the surface of the box (walls and roof), m."""
+    """Distance of points to the surface of the box (walls and roof), m: (N,) for one
+    ``centre_xy`` (2,), (C, N) for C centres (C, 2), each row what its centre alone gives."""
     c, s = np.cos(yaw), np.sin(yaw)
-    d = xyz[:, :2] - centre_xy
-    u = c * d[:, 0] + s * d[:, 1]
-    v = -s * d[:, 0] + c * d[:, 1]
+    d = xyz[:, :2] - np.asarray(centre_xy, float)[..., None, :]
+    u = c * d[..., 0] + s * d[..., 1]
+    v = -s * d[..., 0] + c * d[..., 1]
     z = xyz[:, 2] - ground_z
     du, dv = np.abs(u) - L / 2, np.abs(v) - W / 2
     outside = np.hypot(np.maximum(du, 0), np.maximum(dv, 0))
@@ -86,10 +87,11 @@ def _surface_distance(xyz, centre_xy, yaw, L, W, H, ground_z):
 
 def _box_frame(xy, centre_xy, yaw):
     """Plan coordinates (u along the box's length, v across it) of points or cameras
-    (N, 2 or more) in the frame of a box at ``centre_xy`` turned by ``yaw``."""
+    (N, 2 or more) in the frame of a box at ``centre_xy`` turned by ``yaw``: (N,) each, or
+    (C, N) for C centres (C, 2)."""
     c, s = np.cos(yaw), np.sin(yaw)
-    d = np.atleast_2d(np.asarray(xy, float))[:, :2] - centre_xy
-    return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    d = np.atleast_2d(np.asarray(xy, float))[:, :2] - np.asarray(centre_xy, float)[..., None, :]
+    return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
 
 
 def _nearest_wall_is_end(u, v, L, W) -> np.ndarray:
@@ -107,8 +109,10 @@ def _seen_through(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     on_u = _nearest_wall_is_end(u, v, L, W)
     # the wall at +u faces away from every camera when all of them stand at smaller u than
     # the point (and so on for -u, +-v)
-    away_u = ((u > 0) & (u > eu.max())) | ((u < 0) & (u < eu.min()))
-    away_v = ((v > 0) & (v > ev.max())) | ((v < 0) & (v < ev.min()))
+    eu_max, eu_min = eu.max(axis=-1, keepdims=True), eu.min(axis=-1, keepdims=True)
+    ev_max, ev_min = ev.max(axis=-1, keepdims=True), ev.min(axis=-1, keepdims=True)
+    away_u = ((u > 0) & (u > eu_max)) | ((u < 0) & (u < eu_min))
+    away_v = ((v > 0) & (v > ev_max)) | ((v < 0) & (v < ev_min))
     return np.where(on_u, away_u, away_v)
 
 
@@ -120,12 +124,13 @@ def _to_seen_wall(xyz, eye_xy, centre_xy, yaw, size) -> np.ndarray:
     faces away: it is off the seen surface by its small distance to the side, no more."""
     L, W, _ = size
     (u, v), (eu, ev) = _box_frame(xyz, centre_xy, yaw), _box_frame(eye_xy, centre_xy, yaw)
-    out = np.full(len(u), np.inf)
+    out = np.full(u.shape, np.inf)
     over_v, over_u = np.maximum(np.abs(v) - W / 2, 0), np.maximum(np.abs(u) - L / 2, 0)
-    for seen, dist in ((eu.max() > L / 2, np.hypot(u - L / 2, over_v)), (eu.min() < -L / 2, np.hypot(u + L / 2, over_v)),
-                       (ev.max() > W / 2, np.hypot(v - W / 2, over_u)), (ev.min() < -W / 2, np.hypot(v + W / 2, over_u))):
-        if seen:
-            out = np.minimum(out, dist)
+    eu_max, eu_min = eu.max(axis=-1, keepdims=True), eu.min(axis=-1, keepdims=True)
+    ev_max, ev_min = ev.max(axis=-1, keepdims=True), ev.min(axis=-1, keepdims=True)
+    for seen, dist in ((eu_max > L / 2, np.hypot(u - L / 2, over_v)), (eu_min < -L / 2, np.hypot(u + L / 2, over_v)),
+                       (ev_max > W / 2, np.hypot(v - W / 2, over_u)), (ev_min < -W / 2, np.hypot(v + W / 2, over_u))):
+        out = np.where(seen, np.minimum(out, dist), out)  # per centre: only the walls a camera faces
     return out
 
 
@@ -183,6 +188,8 @@ class Occluder:
 
 
 HIDDEN_BLOCK = 1 << 18  # segments per block of ``hidden_by`` (2 MB per float64 temporary)
+POINT_BLOCK = 1 << 18  # points x centres per block of ``fit_cuboid``'s point cost
+COST_BLOCK = 1 << 18  # samples x views per block of ``_BoxViews.costs`` (6 MB per (.., 3) float64 temporary)
 
 
 def hidden_by(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
@@ -279,51 +286,75 @@ class _BoxViews:
         count against the right box and for one lying along the row.  (Not a long side:
         the whole box adds only the end's sliver to its image, and where part of the side
         is hidden, a car before it, the end's sliver is what pins the box along it.)"""
-        if not self.n:
-            return 0.0
+        return float(self.costs(np.asarray(corners, float)[None], occluders, [face])[0])
+
+    def costs(self, corners: np.ndarray, occluders: list | None = None, faces: list | None = None) -> np.ndarray:
+        """``cost`` of each of C candidate boxes (``corners`` (C, 8, 3), ``faces`` one per box
+        or None), all projected at once: each the number ``cost`` gives for it alone."""
+        out = np.zeros(len(corners))
+        if not self.n or not len(corners):
+            return out
         fine = bool(occluders)
-        pts = (_fine_weights(corners) if fine else _EDGE_WEIGHTS) @ corners
-        n_box = len(pts)
-        if face is not None:
-            pts = np.concatenate([pts, _face_weights(corners, face, fine) @ corners])
-        total = 0.0
+        faces = faces if faces is not None else [None] * len(corners)
+        alike: dict = {}  # boxes sampled by the same weights go together
+        for i, (c, face) in enumerate(zip(corners, faces)):
+            w = _fine_weights(c) if fine else _EDGE_WEIGHTS
+            fw = None if face is None else _face_weights(c, face, fine)
+            alike.setdefault((id(w), id(fw)), (w, fw, []))[2].append(i)
+        for w, fw, idx in alike.values():
+            per_box = (len(w) + (0 if fw is None else len(fw))) * self.n
+            step = max(1, COST_BLOCK // per_box)
+            for j in range(0, len(idx), step):
+                sel = idx[j:j + step]
+                out[sel] = self._costs(corners[sel], w, fw, occluders)
+        return out
+
+    def _costs(self, corners, w, fw, occluders) -> np.ndarray:
+        pts = np.matmul(w, corners)  # (C, n, 3)
+        n_box = pts.shape[1]
+        if fw is not None:
+            pts = np.concatenate([pts, np.matmul(fw, corners)], axis=1)
+        n_c, n_pts = pts.shape[:2]
+        total = np.zeros(n_c)
         for cam, R, t, boxes, eyes in self.groups:
             k = len(boxes)
-            P = np.matmul(pts, R.transpose(0, 2, 1)) + t[:, None, :]
-            uv, valid = cam.project(P.reshape(-1, 3))
-            uv = _beyond_view(cam, P.reshape(-1, 3), uv, valid)
-            valid = valid.reshape(k, -1)
-            # (2, k, n): u and v each contiguous along the samples, which are reduced
-            uv = uv.T.reshape(2, k, -1)
-            seen = ~hidden_by(eyes, pts, occluders) if occluders else None  # (k, n)
+            P = (np.matmul(pts[:, None], R.transpose(0, 2, 1)[None]) + t[None, :, None, :]).reshape(-1, 3)
+            uv, valid = cam.project(P)
+            uv = _beyond_view(cam, P, uv, valid)
+            valid = valid.reshape(n_c, k, n_pts)
+            # (2, C, k, n): u and v each contiguous along the samples, which are reduced
+            uv = np.ascontiguousarray(uv.T).reshape(2, n_c, k, n_pts)
+            seen = None
+            if occluders:  # (C, k, n)
+                seen = ~hidden_by(eyes, pts.reshape(-1, 3), occluders).reshape(k, n_c, n_pts).transpose(1, 0, 2)
             size = np.array([cam.width, cam.height], float)
-            cost = _image_cost(uv[:, :, :n_box], valid[:, :n_box], None if seen is None else seen[:, :n_box], boxes, size)
-            if face is not None:
-                cost = np.minimum(cost, _image_cost(uv[:, :, n_box:], valid[:, n_box:],
-                                                    None if seen is None else seen[:, n_box:], boxes, size))
-            total += float(cost.sum())
+            cost = _image_cost(uv[..., :n_box], valid[..., :n_box], None if seen is None else seen[..., :n_box], boxes, size)
+            if fw is not None:
+                cost = np.minimum(cost, _image_cost(uv[..., n_box:], valid[..., n_box:],
+                                                    None if seen is None else seen[..., n_box:], boxes, size))
+            total += np.ascontiguousarray(cost).sum(axis=-1)
         return total / self.n
 
 
 def _image_cost(uv, valid, seen, boxes, size) -> np.ndarray:
-    """Per view (k), 1 - IoU of the bounding box of the samples' images (``uv`` (2, k, n),
-    ``valid`` (k, n); ``seen`` (k, n) or None: the samples no occluder hides) with the
-    track box; 1 where no sample projects or nothing is seen."""
-    ok = valid.any(axis=1)
+    """Per view (k), 1 - IoU of the bounding box of the samples' images (``uv`` (2, ..., k, n),
+    ``valid`` (..., k, n); ``seen`` (..., k, n) or None: the samples no occluder hides) with the
+    track box; 1 where no sample projects or nothing is seen.  (...: candidate boxes.)"""
+    ok = valid.any(axis=-1)
     if seen is not None:
-        ok &= seen.any(axis=1)
-        lo_raw = np.where(seen, uv, np.inf).min(axis=2).T
-        hi_raw = np.where(seen, uv, -np.inf).max(axis=2).T
+        ok &= seen.any(axis=-1)
+        lo_raw = np.moveaxis(uv.min(axis=-1, where=seen, initial=np.inf), 0, -1)
+        hi_raw = np.moveaxis(uv.max(axis=-1, where=seen, initial=-np.inf), 0, -1)
         lo_raw = np.where(np.isfinite(lo_raw), lo_raw, 0.0)
         hi_raw = np.where(np.isfinite(hi_raw), hi_raw, 0.0)
     else:
-        lo_raw, hi_raw = uv.min(axis=2).T, uv.max(axis=2).T
+        lo_raw, hi_raw = np.moveaxis(uv.min(axis=-1), 0, -1), np.moveaxis(uv.max(axis=-1), 0, -1)
     lo, hi = np.clip(lo_raw, 0, size), np.clip(hi_raw, 0, size)
-    ok &= ((hi - lo) >= 1).all(axis=1)
-    ix = np.maximum(0.0, np.minimum(hi[:, 0], boxes[:, 2]) - np.maximum(lo[:, 0], boxes[:, 0]))
-    iy = np.maximum(0.0, np.minimum(hi[:, 1], boxes[:, 3]) - np.maximum(lo[:, 1], boxes[:, 1]))
+    ok &= ((hi - lo) >= 1).all(axis=-1)
+    ix = np.maximum(0.0, np.minimum(hi[..., 0], boxes[:, 2]) - np.maximum(lo[..., 0], boxes[:, 0]))
+    iy = np.maximum(0.0, np.minimum(hi[..., 1], boxes[:, 3]) - np.maximum(lo[..., 1], boxes[:, 1]))
     inter = ix * iy
-    union = np.prod(hi - lo, axis=1) + np.prod(boxes[:, 2:] - boxes[:, :2], axis=1) - inter
+    union = np.prod(hi - lo, axis=-1) + np.prod(boxes[:, 2:] - boxes[:, :2], axis=1) - inter
     return np.where(ok, 1.0 - inter / np.maximum(union, 1e-9), 1.0)
 
 
@@ -377,13 +408,17 @@ def _face_weights(corners: np.ndarray, face: tuple, fine: bool) -> np.ndarray:
 def end_face(xyz: np.ndarray, centre_xy, yaw: float, size) -> tuple | None:
     """The wall (bottom corners' indices, ``WALLS``) that most of the points lie nearest,
     where it is an end wall of the box at ``centre_xy``, ``yaw`` (``size``); else None."""
+    return end_faces(xyz, np.asarray(centre_xy, float)[None], yaw, size)[0]
+
+
+def end_faces(xyz: np.ndarray, centres: np.ndarray, yaw: float, size) -> list:
+    """``end_face`` for each of the centres (C, 2)."""
     L, W, _ = size
-    u, v = _box_frame(xyz, centre_xy, yaw)
+    u, v = _box_frame(xyz, centres, yaw)
     on_u = _nearest_wall_is_end(u, v, L, W)
-    counts = [int(np.sum(~on_u & (v < 0))), int(np.sum(on_u & (u > 0))), int(np.sum(~on_u & (v > 0))),
-              int(np.sum(on_u & (u < 0)))]
-    k = int(np.argmax(counts))
-    return WALLS[k] if k in (1, 3) else None
+    counts = np.stack([np.sum(~on_u & (v < 0), axis=-1), np.sum(on_u & (u > 0), axis=-1), np.sum(~on_u & (v > 0), axis=-1),
+                       np.sum(on_u & (u < 0), axis=-1)], axis=-1)
+    return [WALLS[k] if k in (1, 3) else None for k in np.argmax(counts, axis=-1).tolist()]
 
 
 @dataclass
@@ -482,27 +517,48 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     eye = (np.array([o.centre[:2] for o in observations[:: max(1, len(observations) // 24)]])
            if observations else None)
 
-    def point_cost(centre, yaw, size):
-        d = np.minimum(_surface_distance(xyz, centre, yaw, *size, ground_z), 0.5)
-        if eye is not None:
-            away = _seen_through(xyz, eye, centre, yaw, size)
-            if away.any():  # off the seen surface: by the distance to a seen wall, at most 0.5
-                d = np.where(away, np.maximum(d, np.minimum(_to_seen_wall(xyz, eye, centre, yaw, size), 0.5)), d)
-        return float(np.mean(d)) / 0.1
+    # candidates are costed together, as many at a time as keep a temporary near POINT_BLOCK
+    per_block = max(1, POINT_BLOCK // max(len(xyz), 1))
+
+    def point_costs(centres, yaw, size) -> np.ndarray:
+        """(C,) the point cost of each of the centres (C, 2)."""
+        out = np.empty(len(centres))
+        for i in range(0, len(centres), per_block):
+            ctr = centres[i:i + per_block]
+            d = np.minimum(_surface_distance(xyz, ctr, yaw, *size, ground_z), 0.5)
+            if eye is not None:
+                away = _seen_through(xyz, eye, ctr, yaw, size)
+                if away.any():  # off the seen surface: by the distance to a seen wall, at most 0.5
+                    d = np.where(away, np.maximum(d, np.minimum(_to_seen_wall(xyz, eye, ctr, yaw, size), 0.5)), d)
+            out[i:i + per_block] = np.mean(d, axis=-1) / 0.1
+        return out
 
     mid = xyz[:, :2].mean(axis=0)
     avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < AVOID_REACH_M]
     occluders = [o for o in (occluders or []) if np.linalg.norm(np.asarray(o.centre_xy) - mid) < AVOID_REACH_M]
 
-    def penalty(centre, yaw, size):
+    def penalties(centres, yaw, size) -> np.ndarray:
         if not avoid:
-            return 0.0
-        return AVOID_WEIGHT * interpenetration(footprint(centre, size[0], size[1], yaw), avoid)
+            return np.zeros(len(centres))
+        return np.array([AVOID_WEIGHT * interpenetration(footprint(c, size[0], size[1], yaw), avoid) for c in centres])
 
-    def total(centre, yaw, size):
-        corners = box_corners([centre[0], centre[1], ground_z], size, yaw)
-        face = None if occluders_given else end_face(xyz, centre, yaw, size)
-        return point_cost(centre, yaw, size) + box_weight * views.cost(corners, occluders, face) + penalty(centre, yaw, size)
+    def totals(centres, yaw, size) -> np.ndarray:
+        """(C,) the fit's cost at each of the centres (C, 2), for one yaw and size."""
+        centres = np.asarray(centres, float).reshape(-1, 2)
+        corners = np.array([box_corners([c[0], c[1], ground_z], size, yaw) for c in centres])
+        faces = None if occluders_given else end_faces(xyz, centres, yaw, size)
+        return (point_costs(centres, yaw, size) + box_weight * views.costs(corners, occluders, faces)
+                + penalties(centres, yaw, size))
+
+    def total(centre, yaw, size) -> float:
+        return float(totals(centre, yaw, size)[0])
+
+    def best_of(centres, ks, k_best, ctr_best):
+        """The first of the centres that costs less than ``k_best``, and the least (what
+        trying them one by one, keeping each that beats the best so far, ends with)."""
+        costs.extend(zip(ks.tolist(), centres))
+        i = int(np.argmin(np.where(np.isnan(ks), np.inf, ks)))
+        return (float(ks[i]), centres[i]) if ks[i] < k_best else (k_best, ctr_best)
 
     # Without the other models as occluders, nothing says what hides the walls behind the
     # face the points lie on: its own image may explain a track box (``_BoxViews.cost``).
@@ -519,10 +575,10 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
             c, s = np.cos(yaw), np.sin(yaw)
             u = c * xyz[:, 0] + s * xyz[:, 1]
             v = -s * xyz[:, 0] + c * xyz[:, 1]
-            for cu in _axis_candidates(u, L):
-                for cv in _axis_candidates(v, W):
-                    centre = np.array([c * cu - s * cv, s * cu + c * cv])
-                    ranked.append((point_cost(centre, yaw, size) + penalty(centre, yaw, size), centre, yaw))
+            centres = np.array([[c * cu - s * cv, s * cu + c * cv]
+                                for cu in _axis_candidates(u, L) for cv in _axis_candidates(v, W)])
+            ks = point_costs(centres, yaw, size) + penalties(centres, yaw, size)
+            ranked += [(k, centre, yaw) for k, centre in zip(ks.tolist(), centres)]
         ranked.sort(key=lambda t: t[0])
         picked = ranked[:4]
         # one visible face fits the points as well as a long side as it does as an end (a
@@ -547,36 +603,29 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     # refinement grid's span (+-0.3 m) still closes, for the time four refinements take
     step_m = 2 * SLIDE_STEP_M if per_class else SLIDE_STEP_M
 
+    costs: list = []  # (cost, centre) of every centre a refinement tried
+
     def refine(centre, yaw, cls):
         size = SIZE_CLASSES[cls]
         c, s = np.cos(yaw), np.sin(yaw)
         k_best, ctr_best = total(centre, yaw, size), centre
-        costs = [(k_best, ctr_best)]
+        costs[:] = [(k_best, ctr_best)]
         # Points on part of one face leave the box free to slide along that face: every
         # candidate above was ranked by the points alone, so slide the winner along each axis
         # by up to half its extent and let the 2D boxes decide too.
         for axis, extent in ((np.array([c, s]), size[0]), (np.array([-s, c]), size[1])):
-            base = ctr_best
-            for d in np.arange(-extent / 2, extent / 2 + 1e-9, step_m):
-                ctr = base + d * axis
-                k = total(ctr, yaw, size)
-                costs.append((k, ctr))
-                if k < k_best:
-                    k_best, ctr_best = k, ctr
+            ds = np.arange(-extent / 2, extent / 2 + 1e-9, step_m)
+            ctrs = ctr_best + ds[:, None] * axis
+            k_best, ctr_best = best_of(ctrs, totals(ctrs, yaw, size), k_best, ctr_best)
         for step in (0.1, 0.03):
-            base = ctr_best
-            for du in np.arange(-3, 4) * step:
-                for dv in np.arange(-3, 4) * step:
-                    ctr = base + np.array([c * du - s * dv, s * du + c * dv])
-                    k = total(ctr, yaw, size)
-                    costs.append((k, ctr))
-                    if k < k_best:
-                        k_best, ctr_best = k, ctr
+            du, dv = (g.ravel() for g in np.meshgrid(np.arange(-3, 4) * step, np.arange(-3, 4) * step, indexing="ij"))
+            ctrs = ctr_best + np.stack([c * du - s * dv, s * du + c * dv], axis=1)
+            k_best, ctr_best = best_of(ctrs, totals(ctrs, yaw, size), k_best, ctr_best)
         near = np.array([ctr for k, ctr in costs if k <= k_best * (1 + FLAT_SHARE) + 1e-6])
         unc = float(np.max(np.linalg.norm(near - ctr_best, axis=1))) + 0.03
         L, W, H = size
         d = _surface_distance(xyz, ctr_best, yaw, L, W, H, ground_z)
-        k_fit = k_best - penalty(ctr_best, yaw, size)
+        k_fit = k_best - float(penalties([ctr_best], yaw, size)[0])
         yaw_out = float((yaw + np.pi) % (2 * np.pi) - np.pi)
         return k_best, Cuboid(np.array([ctr_best[0], ctr_best[1], ground_z + H / 2]), yaw_out, cls, size, ground_z,
                               k_fit, float(np.median(d)), unc, len(xyz))
