@@ -243,45 +243,6 @@ def test_fixed_wide_input_fills_with_a_ring_frame(tmp_path):
     assert np.allclose(boxes[0], (np.array([258, 145, 318, 175]) - [3, 0, 3, 0]) * 1080 / 320, atol=0.01)
 
 
-def test_images_are_decoded_no_larger_than_the_model_needs(tmp_path):
-    """A JPEG is decoded at the smallest of 1/8, 1/4, 1/2 that a letterbox to the model's
-    input still shrinks, with the factors back to its own pixels; other sizes whole."""
-    from vat.images import read_image, read_image_reduced
-    rng = np.random.default_rng(3)
-    img = cv2.GaussianBlur(rng.integers(0, 255, (1080, 1920, 3), dtype=np.uint8), (0, 0), 3)
-    path = tmp_path / "frame.jpg"
-    cv2.imwrite(str(path), img)
-    for at_least, shape in (((448, 448), (270, 480)), ((576, 320), (540, 960)), ((200, 100), (135, 240)),
-                            ((2000, 2000), (1080, 1920))):
-        got, (sx, sy) = read_image_reduced(path, at_least)
-        assert got.shape[:2] == shape and (sx, sy) == (1920 / shape[1],) * 2
-    quarter, _ = read_image_reduced(path, (448, 448))
-    whole = cv2.resize(read_image(path), (480, 270), interpolation=cv2.INTER_AREA)
-    assert np.abs(quarter.astype(int) - whole).mean() < 3  # the same picture
-    with pytest.raises(VatError, match="frame.txt"):
-        read_image_reduced(tmp_path / "frame.txt", (448, 448))
-
-
-def test_survey_boxes_come_back_in_the_whole_images_pixels(tiny_workspace, tmp_path):
-    """``detect_workspace`` decodes the survey's images reduced; its boxes are where the
-    detector puts them on the whole image."""
-    out = np.array([[30, 34, 16, 8, 0.9]] + [[0, 0, 1, 1, 0]] * 9, np.float32).T[None]
-    model = _const_model(tmp_path / "fixed.onnx", out, input_shape=(1, 3, 64, 64))
-    ws = tmp_path / "ws"
-    shutil.copytree(tiny_workspace / "survey", ws / "survey")
-    detect_workspace(ws, DetectConfig(model=str(model)), log=lambda *a: None)
-    rows = json.loads((ws / "detections" / "c0.json").read_text())
-    from vat.survey import load_survey, read_image
-    survey = load_survey(ws)
-    frame = next(f for f in survey.frames if "c0" in f.images)
-    full = read_image(survey, frame, "c0")
-    assert full.shape[1] // 64 >= 4  # the test's images are decoded at a quarter
-    boxes, _ = Detector(DetectConfig(model=str(model)))(full)
-    x0, y0, x1, y1 = boxes[0]
-    got = next(r["bbox"] for r in rows if r["frame"] == frame.index)
-    assert np.allclose(got, [x0, y0, x1 - x0, y1 - y0], atol=0.05)
-
-
 def test_more_candidates_than_go_into_nms_keep_the_letterbox_offset(tmp_path):
     """A model with more boxes above the threshold than ``MAX_CANDIDATES`` (a dense every-cell
     export, a YOLO export on a busy photo): the best go into NMS and the boxes come back to

@@ -58,24 +58,6 @@ def read_image(path, flags=cv2.IMREAD_COLOR, where: str | None = None) -> np.nda
     camera) when it is missing, a folder, not an image, or truncated.  OpenCV decodes a
     JPEG cut short without complaint (grey below the cut), so a JPEG must hold its
     end-of-image marker (FF D9) near its end."""
-    return _read(path, flags, where)[0]
-
-
-_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
-
-
-def read_image_reduced(path, at_least: tuple[int, int], where: str | None = None) -> tuple[np.ndarray, tuple]:
-    """A colour image decoded at 1/2, 1/4 or 1/8 of its size, the smallest of them whose
-    width reaches ``at_least[0]`` or whose height reaches ``at_least[1]`` (what a letterbox
-    to that size then still shrinks), else whole; and the factors (x, y) from its pixels to
-    the whole image's (the reduction: a size not divisible by it is rounded up, the last
-    pixel reaching past the edge).  A JPEG is then decoded by libjpeg's scaled inverse DCT, each output
-    pixel from its block's low frequencies: a fraction of a whole decode's time and no
-    separate resize.  The same checks and errors as ``read_image``."""
-    return _read(path, cv2.IMREAD_COLOR, where, at_least)
-
-
-def _read(path, flags, where, at_least=None) -> tuple[np.ndarray, tuple]:
     path = Path(path)
     at = f" ({where})" if where else ""
     if path.is_dir():
@@ -92,15 +74,10 @@ def _read(path, flags, where, at_least=None) -> tuple[np.ndarray, tuple]:
     if size and size[0] * size[1] > MAX_PIXELS:
         raise VatError(path, f"claims {size[0]}x{size[1]} pixels, more than vat decodes ({MAX_PIXELS / 1e6:.0f} Mpx): "
                              f"a corrupt or hostile file{at}")
-    k = 1
-    if at_least is not None and size:
-        k, flags = next(((k, f) for k, f in _REDUCED if -(-size[0] // k) >= at_least[0] or -(-size[1] // k) >= at_least[1]),
-                        (1, flags))
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
     if img is None or img.size == 0:
         raise VatError(path, f"cannot be read as an image (truncated or not an image){at}")
-    # decoded pixel j spans the image's k pixels from k * j (the last one may reach past the edge)
-    return img, (float(k), float(k))
+    return img
 
 
 def as_bgr(img, where="image") -> np.ndarray:

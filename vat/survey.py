@@ -340,16 +340,6 @@ def read_image(survey: Survey, frame: Frame, cam: str, flags=None) -> np.ndarray
     return read_image_file(p, cv2.IMREAD_COLOR if flags is None else flags, where=f"frame {frame.index}, camera {cam}")
 
 
-def read_image_reduced(survey: Survey, frame: Frame, cam: str, at_least: tuple[int, int]) -> tuple[np.ndarray, tuple]:
-    """One survey image decoded at a fraction of its size that still covers ``at_least``
-    (``vat.images.read_image_reduced``), and the factors (x, y) back to its own pixels."""
-    from .images import read_image_reduced as read_reduced_file
-    p = survey.image_path(frame, cam)
-    if p is None:
-        raise VatError(f"frame {frame.index}", f"camera {cam} has no image")
-    return read_reduced_file(p, at_least, where=f"frame {frame.index}, camera {cam}")
-
-
 def decode_all(survey: Survey, log=print) -> int:
     """Decode every image of the survey (``vat check --full``): a truncated or corrupt file
     is a VatError naming its frame and camera.  Returns the number of images decoded."""

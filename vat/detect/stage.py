@@ -21,7 +21,7 @@ from ..config import DetectConfig, UndistortConfig
 from ..errors import VatError
 from ..images import as_bgr, list_images, read_image as read_image_file
 from ..io import write_json
-from ..survey import CAMERA_NAMES, image_id, load_survey, read_image, read_image_reduced
+from ..survey import CAMERA_NAMES, image_id, load_survey, read_image
 from ..undistort import undistorter
 from ..workspace import workspace as _workspace
 from ..parallel import Workers, chunks, task_survey, task_threads, worker_cache
@@ -55,17 +55,11 @@ def detect_chunk(workspace: str, cfg: DetectConfig, mode: str, undistort_cfg, ke
     out, t_model = [], 0.0
     for fi, cam in keys:
         frame = frames[fi]
+        img = read_image(survey, frame, cam)
         und = undistorter(survey.cameras[cam].camera, undistort_cfg) if mode == "undistorted" else None
-        if und is None:  # the model sees the image letterboxed to its input: decode no more of it
-            img, (sx, sy) = read_image_reduced(survey, frame, cam, (det.size[1], det.size[0]))
-        else:
-            img, (sx, sy) = read_image(survey, frame, cam), (1.0, 1.0)
         t = time.perf_counter()
         boxes, scores = det(und.image(img) if und else img, survey.image_path(frame, cam))
         t_model += time.perf_counter() - t
-        if (sx, sy) != (1.0, 1.0):
-            w, h = survey.cameras[cam].camera.width, survey.cameras[cam].camera.height
-            boxes = np.minimum(boxes * np.array([sx, sy, sx, sy], np.float32), np.array([w, h, w, h], np.float32))
         fish = und.boxes_to_fisheye(boxes) if und is not None else boxes
         rows = []
         for k in range(len(scores)):
