@@ -63,6 +63,20 @@ def _cache_size():
     return len(parallel._CACHE)
 
 
+def _malloc_env(_):
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
+
+
+def test_our_workers_keep_glibcs_own_malloc_thresholds(two_workers, monkeypatch):
+    """Dask's nannies set MALLOC_TRIM_THRESHOLD_ (every large array then a fresh mmap);
+    our local cluster's workers run without it, before and after a restart, and still on
+    one thread each."""
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [(None, "1"), (None, "1")]
+    two_workers.forget()
+    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [(None, "1"), (None, "1")]
+
+
 def test_forget_drops_what_the_workers_built(two_workers):
     assert two_workers.map(_cached, [(k,) for k in range(8)]) == list(range(8))
     assert sum(two_workers.client.run(_cache_size).values()) >= 8

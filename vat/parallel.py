@@ -41,6 +41,15 @@ stage then stops with one line) instead of waiting for ever: far above a nanny's
 killed worker (about a second here)."""
 RESTART_TIMEOUT_S = 60.0
 """How long the restart between stages may take before the cluster is replaced."""
+WORKER_MALLOC_TRIM = None
+"""``MALLOC_TRIM_THRESHOLD_`` of our local cluster's workers: None leaves glibc its own
+(dynamic) thresholds.  Dask's nannies set 65536 by default so that freed memory goes back
+to the system at once; glibc then also stops raising its mmap threshold, so every array
+of 128 kB or more is a fresh mmap and its pages fault in again, and every free above 64 kB
+at the heap's top is handed back.  The model stage's arrays over many candidate boxes are
+such arrays: on ``thesis_sunny`` it took 18.0 s in one process, 37.4 s with Dask's
+setting (37.7 s against 31.1 s for the code before those arrays).  Memory is handed back
+between stages instead: each stage ends with ``release_memory`` and the workers restart."""
 
 
 def task_threads() -> int:
@@ -146,7 +155,9 @@ class Workers:
             self.log(f"parallel: connected to the Dask scheduler at {self.scheduler} ({n} workers)")
         else:
             import dask
-            with dask.config.set({"distributed.scheduler.no-workers-timeout": f"{NO_WORKERS_TIMEOUT_S}s"}):
+            with dask.config.set({"distributed.scheduler.no-workers-timeout": f"{NO_WORKERS_TIMEOUT_S}s",
+                                  # glibc's own trimming (see WORKER_MALLOC_TRIM): None unsets Dask's
+                                  "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
                 self._cluster = LocalCluster(n_workers=self.requested, threads_per_worker=1, processes=True,
                                              dashboard_address=":0", silence_logs=logging.ERROR,
                                              env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
