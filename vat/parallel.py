@@ -49,7 +49,8 @@ of 128 kB or more is a fresh mmap and its pages fault in again, and every free a
 at the heap's top is handed back.  The model stage's arrays over many candidate boxes are
 such arrays: on ``thesis_sunny`` it took 18.0 s in one process, 37.4 s with Dask's
 setting (37.7 s against 31.1 s for the code before those arrays).  Memory is handed back
-between stages instead: each stage ends with ``release_memory`` and the workers restart."""
+after each task instead (``release_memory`` in ``_run_task``), and the workers restart
+between stages."""
 
 
 def task_threads() -> int:
@@ -85,15 +86,25 @@ def release_memory() -> None:
     elsewhere).  What a stage freed (an OCR engine, its largest crops' buffers) otherwise
     stays resident in the process through the stages that follow; Dask's documentation
     ("memory not released back to the OS") calls the same function."""
-    import ctypes
-    import ctypes.util
-    name = ctypes.util.find_library("c")
-    if not name:
-        return
-    try:
-        ctypes.CDLL(name).malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+def _malloc_trim():
+    """glibc's ``malloc_trim``, looked up once per process; None where there is none."""
+    if "malloc_trim" not in _LIBC:
+        import ctypes
+        import ctypes.util
+        name = ctypes.util.find_library("c")
+        try:
+            _LIBC["malloc_trim"] = ctypes.CDLL(name).malloc_trim if name else None
+        except (OSError, AttributeError):  # not glibc
+            _LIBC["malloc_trim"] = None
+    return _LIBC["malloc_trim"]
+
+
+_LIBC: dict = {}
 
 
 def _forget():
@@ -109,7 +120,10 @@ def _run_task(fn, args):
     global _IN_TASK
     _single_threaded()
     _IN_TASK = True
-    return fn(*args)
+    try:
+        return fn(*args)
+    finally:  # what the task freed goes back to the system before the next (WORKER_MALLOC_TRIM)
+        release_memory()
 
 
 def default_workers() -> int:
