@@ -64,17 +64,19 @@ def _cache_size():
 
 
 def _malloc_env(_):
-    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
+    return tuple(os.environ.get(k) for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS"))
 
 
-def test_our_workers_keep_glibcs_own_malloc_thresholds(two_workers, monkeypatch):
-    """Dask's nannies set MALLOC_TRIM_THRESHOLD_ (every large array then a fresh mmap);
-    our local cluster's workers run without it, before and after a restart, and still on
-    one thread each."""
-    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
-    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [(None, "1"), (None, "1")]
+def test_our_workers_run_with_our_malloc_thresholds(two_workers):
+    """Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 (every large array then a fresh
+    mmap); our local cluster's workers run with ``WORKER_MALLOC_ENV`` instead, before and
+    after a restart, and still on one thread each."""
+    from vat.parallel import WORKER_MALLOC_ENV
+    want = (WORKER_MALLOC_ENV["MALLOC_MMAP_THRESHOLD_"], WORKER_MALLOC_ENV["MALLOC_TRIM_THRESHOLD_"], "1")
+    assert want[1] != "65536"
+    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [want, want]
     two_workers.forget()
-    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [(None, "1"), (None, "1")]
+    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [want, want]
 
 
 def test_forget_drops_what_the_workers_built(two_workers):

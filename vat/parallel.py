@@ -41,16 +41,19 @@ stage then stops with one line) instead of waiting for ever: far above a nanny's
 killed worker (about a second here)."""
 RESTART_TIMEOUT_S = 60.0
 """How long the restart between stages may take before the cluster is replaced."""
-WORKER_MALLOC_TRIM = None
-"""``MALLOC_TRIM_THRESHOLD_`` of our local cluster's workers: None leaves glibc its own
-(dynamic) thresholds.  Dask's nannies set 65536 by default so that freed memory goes back
-to the system at once; glibc then also stops raising its mmap threshold, so every array
-of 128 kB or more is a fresh mmap and its pages fault in again, and every free above 64 kB
-at the heap's top is handed back.  The model stage's arrays over many candidate boxes are
-such arrays: on ``thesis_sunny`` it took 18.0 s in one process, 37.4 s with Dask's
-setting (37.7 s against 31.1 s for the code before those arrays).  Memory is handed back
-after each task instead (``release_memory`` in ``_run_task``), and the workers restart
-between stages."""
+WORKER_MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": str(8 << 20), "MALLOC_TRIM_THRESHOLD_": str(16 << 20)}
+"""glibc's malloc thresholds for our local cluster's workers (replacing Dask's nanny setting,
+``MALLOC_TRIM_THRESHOLD_=65536``).  With Dask's, glibc also stops raising its mmap threshold,
+so every array of 128 kB or more is a fresh mmap whose pages fault in again, and every free
+above 64 kB at the heap's top goes back at once: the model stage's arrays over many
+candidate boxes (up to 6 MB) and every decoded 1920x1080 frame (6.2 MB) paid that.  Here
+arrays up to 8 MB reuse the heap, larger ones (the OCR's tensors on a large crop) are
+mapped and returned when freed, and the heap's top is trimmed beyond twice that (glibc's
+own rule for its dynamic thresholds); what a task freed goes back after it
+(``release_memory`` in ``_run_task``), and the workers restart between stages.  Measured
+(``tools/bench_pipeline.py thesis_sunny --workers 2``, one window): Dask's setting 140.3 s,
+peak 816 MB; no thresholds at all 86.9 and 91.0 s, 1137 and 1072 MB; these 92.8 s, 993 MB.
+The model stage alone in one process: 18.0 s with glibc's own, 37.4 s with Dask's."""
 
 
 def task_threads() -> int:
@@ -170,8 +173,7 @@ class Workers:
         else:
             import dask
             with dask.config.set({"distributed.scheduler.no-workers-timeout": f"{NO_WORKERS_TIMEOUT_S}s",
-                                  # glibc's own trimming (see WORKER_MALLOC_TRIM): None unsets Dask's
-                                  "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": WORKER_MALLOC_TRIM}):
+                                  **{f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in WORKER_MALLOC_ENV.items()}}):
                 self._cluster = LocalCluster(n_workers=self.requested, threads_per_worker=1, processes=True,
                                              dashboard_address=":0", silence_logs=logging.ERROR,
                                              env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
