@@ -29,6 +29,7 @@ import logging
 import os
 import time
 from contextlib import contextmanager
+from functools import lru_cache
 
 from .errors import VatError
 
@@ -94,20 +95,16 @@ def release_memory() -> None:
         trim(0)
 
 
+@lru_cache(maxsize=1)
 def _malloc_trim():
     """glibc's ``malloc_trim``, looked up once per process; None where there is none."""
-    if "malloc_trim" not in _LIBC:
-        import ctypes
-        import ctypes.util
-        name = ctypes.util.find_library("c")
-        try:
-            _LIBC["malloc_trim"] = ctypes.CDLL(name).malloc_trim if name else None
-        except (OSError, AttributeError):  # not glibc
-            _LIBC["malloc_trim"] = None
-    return _LIBC["malloc_trim"]
-
-
-_LIBC: dict = {}
+    import ctypes
+    import ctypes.util
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):  # not glibc
+        return None
 
 
 def _forget():
@@ -125,7 +122,7 @@ def _run_task(fn, args):
     _IN_TASK = True
     try:
         return fn(*args)
-    finally:  # what the task freed goes back to the system before the next (WORKER_MALLOC_TRIM)
+    finally:  # what the task freed goes back to the system before the next (WORKER_MALLOC_ENV)
         release_memory()
 
 

@@ -69,10 +69,7 @@ def estimate_yaw(xy: np.ndarray, bin_m: float = 0.05) -> float:
 def _surface_distance(xyz, centre_xy, yaw, L, W, H, ground_z):
     """Distance of points to the surface of the box (walls and roof), m: (N,) for one
     ``centre_xy`` (2,), (C, N) for C centres (C, 2), each row what its centre alone gives."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    d = xyz[:, :2] - np.asarray(centre_xy, float)[..., None, :]
-    u = c * d[..., 0] + s * d[..., 1]
-    v = -s * d[..., 0] + c * d[..., 1]
+    u, v = _box_frame(xyz, centre_xy, yaw)
     z = xyz[:, 2] - ground_z
     du, dv = np.abs(u) - L / 2, np.abs(v) - W / 2
     outside = np.hypot(np.maximum(du, 0), np.maximum(dv, 0))
@@ -553,10 +550,11 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     def total(centre, yaw, size) -> float:
         return float(totals(centre, yaw, size)[0])
 
-    def best_of(centres, ks, k_best, ctr_best):
+    def best_of(centres, ks, k_best, ctr_best, tried):
         """The first of the centres that costs less than ``k_best``, and the least (what
-        trying them one by one, keeping each that beats the best so far, ends with)."""
-        costs.extend(zip(ks.tolist(), centres))
+        trying them one by one, keeping each that beats the best so far, ends with); each
+        centre and its cost go onto ``tried``."""
+        tried.extend(zip(ks.tolist(), centres))
         i = int(np.argmin(np.where(np.isnan(ks), np.inf, ks)))
         return (float(ks[i]), centres[i]) if ks[i] < k_best else (k_best, ctr_best)
 
@@ -603,24 +601,22 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     # refinement grid's span (+-0.3 m) still closes, for the time four refinements take
     step_m = 2 * SLIDE_STEP_M if per_class else SLIDE_STEP_M
 
-    costs: list = []  # (cost, centre) of every centre a refinement tried
-
     def refine(centre, yaw, cls):
         size = SIZE_CLASSES[cls]
         c, s = np.cos(yaw), np.sin(yaw)
         k_best, ctr_best = total(centre, yaw, size), centre
-        costs[:] = [(k_best, ctr_best)]
+        costs = [(k_best, ctr_best)]  # every centre tried, with its cost
         # Points on part of one face leave the box free to slide along that face: every
         # candidate above was ranked by the points alone, so slide the winner along each axis
         # by up to half its extent and let the 2D boxes decide too.
         for axis, extent in ((np.array([c, s]), size[0]), (np.array([-s, c]), size[1])):
             ds = np.arange(-extent / 2, extent / 2 + 1e-9, step_m)
             ctrs = ctr_best + ds[:, None] * axis
-            k_best, ctr_best = best_of(ctrs, totals(ctrs, yaw, size), k_best, ctr_best)
+            k_best, ctr_best = best_of(ctrs, totals(ctrs, yaw, size), k_best, ctr_best, costs)
         for step in (0.1, 0.03):
             du, dv = (g.ravel() for g in np.meshgrid(np.arange(-3, 4) * step, np.arange(-3, 4) * step, indexing="ij"))
             ctrs = ctr_best + np.stack([c * du - s * dv, s * du + c * dv], axis=1)
-            k_best, ctr_best = best_of(ctrs, totals(ctrs, yaw, size), k_best, ctr_best)
+            k_best, ctr_best = best_of(ctrs, totals(ctrs, yaw, size), k_best, ctr_best, costs)
         near = np.array([ctr for k, ctr in costs if k <= k_best * (1 + FLAT_SHARE) + 1e-6])
         unc = float(np.max(np.linalg.norm(near - ctr_best, axis=1))) + 0.03
         L, W, H = size
