@@ -8,7 +8,8 @@ from vat.geometry import box_corners, footprint, heading_error_deg, transform_po
 from vat.iso6346 import SIZE_CLASSES
 from vat.model import build_models, fit_cuboid
 from vat.model.cuboid import _BoxViews, Occluder, _edge_weights, hidden_by
-from vat.model.size import decide_size
+from vat.model.cuboid import Cuboid
+from vat.model.size import ROOF_MIDWAY, decide_size, roof_height
 
 from test_model import track
 
@@ -232,6 +233,51 @@ def test_the_points_top_bears_out_the_height_one_way():
     assert not decide_size(std, top=2.85).height_known
     # a fit within the flat share decides nothing, whatever the points' top
     assert not decide_size({"20ft": 0.50, "40ft": 0.60, "20ft_hc": 0.51, "40ft_hc": 0.61}, top=2.88).height_known
+
+
+def test_the_roof_edge_decides_a_height_the_fit_leaves_open():
+    flat = {"20ft": 0.50, "40ft": 0.50, "20ft_hc": 0.50, "40ft_hc": 0.50}  # nothing decided by the fit
+    assert not decide_size(flat).height_known
+    d = decide_size(flat, roof=(2.63, 0.01, 80))  # 11 standard errors below the midway height
+    assert d.height_known and d.size_class == "20ft" and not d.length_known and d.roof == (2.63, 0.01, 80)
+    d = decide_size(flat, roof=(2.86, 0.02, 40))
+    assert d.height_known and d.size_class == "20ft_hc"
+    # within two standard errors of the midway height it decides nothing
+    assert not decide_size(flat, roof=(ROOF_MIDWAY - 0.05, 0.03, 40)).height_known
+    # it fills in only what the fit left open: a fit that decided standard keeps it
+    std = {"20ft": 0.30, "40ft": 0.50, "20ft_hc": 0.36, "40ft_hc": 0.55}
+    assert decide_size(std, roof=(2.86, 0.01, 40)).size_class == "20ft"
+    # a decided length stays with it
+    longer = {"20ft": 0.60, "40ft": 0.40, "20ft_hc": 0.60, "40ft_hc": 0.40}
+    d = decide_size(longer, roof=(2.90, 0.01, 40))
+    assert d.size_class == "40ft_hc" and d.length_known and d.height_known
+    # the roof edge is geometry: a size-type code that disagrees does not overrule it
+    d = decide_size(flat, code_class="20ft", roof=(2.88, 0.01, 40))  # a 22G1 read
+    assert d.size_class == "20ft_hc" and d.code_conflict and d.length_known
+
+
+@pytest.mark.parametrize("cls", ["40ft", "40ft_hc"])
+def test_roof_height_reads_the_roof_from_the_track_boxes_tops(cls):
+    """A door end between two neighbours, its boxes what the camera sees of it: the roof
+    height the boxes' tops give over the right footprint is the container's, and a box cut
+    by the image's top says nothing."""
+    rng = np.random.default_rng(5)
+    xs, tracks = _door_row(rng, ["40ft", cls, "40ft"])
+    t = tracks[1]
+    L, W, H = SIZE_CLASSES[cls]
+    fit = Cuboid(np.array([xs[1], 4.0 + L / 2, H / 2]), np.pi / 2, cls, (L, W, H), 0.0, 0.0, 0.0, 0.0, len(t.xyz))
+    occ = [Occluder((x, 4.0 + 12.192 / 2), np.pi / 2, SIZE_CLASSES["40ft"], 0.0) for x in (xs[0], xs[2])]
+    est, se, n = roof_height(fit, t.observations, occ)
+    assert n >= 10 and abs(est - H) < 0.03 and se < 0.02
+    assert abs(est - ROOF_MIDWAY) > 2 * se
+    # the same fit's footprint drawn shorter: the door end's roof edge is the nearest, so
+    # the length does not change the reading
+    short = Cuboid(np.array([xs[1], 4.0 + 3.03, H / 2]), np.pi / 2, "20ft", (6.058, W, H), 0.0, 0.0, 0.0, 0.0, 1)
+    assert abs(roof_height(short, t.observations, occ)[0] - est) < 0.01
+    # boxes whose top touches the image's top are skipped
+    for ob in t.observations:
+        ob.box = np.array([ob.box[0], 0.0, ob.box[2], ob.box[3]])
+    assert roof_height(fit, t.observations, occ) is None
 
 
 def _second_row(rng, near_cls, far_cls, route=np.arange(-8, 6, 0.6)):

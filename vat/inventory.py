@@ -19,6 +19,8 @@ next size class's fit cost above the best, as a share of the best; ``length_marg
 ``40ft`` or ``unknown``) and ``height`` (``standard``, ``high_cube`` or ``unknown``).  A
 container of unknown length (a door end seen head-on, no code read) is drawn as the
 shortest box behind the end face it shows, ``end_face`` (x, y, z): that is where it is.
+``roof_height_m``: where the fit left the height open, the roof height the track boxes'
+top edges show (``vat.model.size.roof_height``; None where it was not needed).
 """
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ CSV_FIELDS = ["id", "tag_id", "iso_code", "iso_code_votes", "x", "y", "z", "size
               "tracks", "first_frame", "last_frame", "uncertainty_m", "size_source", "size_margin", "length", "height",
               "end_face_x", "end_face_y"]
 SIZE_FIELDS = ("size_source", "size_margin", "length_margin", "height_margin", "length", "height", "end_face",
-               "size_code_class", "size_code_conflict")
+               "size_code_class", "size_code_conflict", "roof_height_m")
 
 _PALETTE = np.array([[230, 25, 75], [60, 180, 75], [255, 225, 25], [0, 130, 200], [245, 130, 48], [145, 30, 180],
                      [70, 240, 240], [240, 50, 230], [210, 245, 60], [250, 190, 212], [0, 128, 128],

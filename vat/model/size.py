@@ -51,6 +51,7 @@ class SizeDecision:
     height_margin: float | None  # and of the other height
     code_class: str | None = None  # the class the size-type code gives, if read
     code_conflict: bool = False  # the code disagreed with what the geometry decided
+    roof: tuple | None = None  # (height m, standard error m, views) from the track boxes' tops: roof_height
 
 
 def _margin(costs: dict, best: str, others) -> float | None:
@@ -74,9 +75,69 @@ STANDARD_HEIGHT = SIZE_CLASSES["20ft"][2]
 HIGH_CUBE_HEIGHT = SIZE_CLASSES["20ft_hc"][2]
 ROOF_MIDWAY = (STANDARD_HEIGHT + HIGH_CUBE_HEIGHT) / 2
 
+# The roof's height from the track boxes' top edges (``roof_height``).
+ROOF_HEIGHTS = np.arange(2.0, 3.6 + 1e-9, 0.05)  # m above the ground: the heights projected, interpolated between
+ROOF_EDGE_STEP_M = 0.25  # samples along the footprint's edges, lifted to each of those heights
+ROOF_MIN_VIEWS = 10  # views a median and its standard error are taken over
+ROOF_SIGNIFICANCE = 2.0  # standard errors between that median and ROOF_MIDWAY for it to decide the height
+IMAGE_EDGE_PX = 2  # a track box this near the image's top or sides may be cut there
+
+
+def roof_height(fit: Cuboid, observations: list, occluders: list | None = None) -> tuple | None:
+    """The height of the roof that the track boxes' top edges show, given the fit's
+    footprint: ``(median, its standard error, views)`` in metres above the ground, or None
+    from fewer than ``ROOF_MIN_VIEWS`` views.
+
+    The cameras ride below any roof, so the top of a container's image is its nearest roof
+    edge, and a track box's top row says how high that edge stands once the footprint is
+    known (the points fix it).  Per view: the footprint's edges, lifted to each of
+    ``ROOF_HEIGHTS``, are projected; the highest image point among those inside the track
+    box's width and hidden by no ``occluders`` (the other models) is where a roof of that
+    height would end the box, and the height at which it meets the box's top is the view's
+    reading.  A box that touches the image's top or sides (``IMAGE_EDGE_PX``) is skipped: it
+    may be cut there.  The median over the views, and its standard error from their
+    interquartile range (1.2533 sigma / sqrt(n), sigma = IQR / 1.349 for normal noise),
+    since a few views of a box drawn round a neighbour or cut by a car read far off.
+
+    This is the height evidence that a face seen head-on still gives (its top edge is in
+    every view), where the fit's cost cannot tell the heights apart: the point term costs
+    only points above the roof, and the 2D term averages 1 - IoU, in which the roof's
+    0.31 m is a small share beside the boxes' sideways jitter."""
+    ring = []
+    fp = fit.footprint()
+    for i in range(4):
+        a, b = fp[i], fp[(i + 1) % 4]
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / ROOF_EDGE_STEP_M)) + 1)
+        ring.append(a + np.linspace(0.0, 1.0, n)[:, None] * (b - a))
+    ring = np.concatenate(ring)
+    G, n = len(ROOF_HEIGHTS), len(ring)
+    pts = np.concatenate([np.broadcast_to(ring, (G, n, 2)),
+                          np.broadcast_to((fit.ground_z + ROOF_HEIGHTS)[:, None, None], (G, n, 1))], axis=2).reshape(-1, 3)
+    readings = []
+    for ob in observations:
+        x1, y1, x2, _ = ob.box
+        cam = ob.camera
+        if y1 <= IMAGE_EDGE_PX or x1 <= IMAGE_EDGE_PX or x2 >= cam.width - 1 - IMAGE_EDGE_PX:
+            continue
+        P = pts @ ob.cam_from_world[:3, :3].T + ob.cam_from_world[:3, 3]
+        uv, ok = cam.project(P)
+        ok &= (P[:, 2] > 0) & (uv[:, 0] >= x1) & (uv[:, 0] <= x2)
+        if occluders and ok.any():
+            ok &= ~hidden_by(ob.centre[None], pts, occluders)[0]
+        top = np.where(ok, uv[:, 1], np.inf).reshape(G, n).min(axis=1)  # (G,) falls as the roof rises
+        seen = np.isfinite(top)
+        if seen.sum() < 2 or not top[seen].min() <= y1 <= top[seen].max():
+            continue
+        order = np.argsort(top[seen], kind="stable")
+        readings.append(float(np.interp(y1, top[seen][order], ROOF_HEIGHTS[seen][order])))
+    if len(readings) < ROOF_MIN_VIEWS:
+        return None
+    q1, med, q3 = np.percentile(readings, [25, 50, 75])
+    return float(med), float(1.2533 * (q3 - q1) / 1.349 / np.sqrt(len(readings))), len(readings)
+
 
 def decide_size(class_costs: dict, code_class: str | None = None, flat: float = FLAT_SHARE,
-                top: float | None = None, also: tuple = ()) -> SizeDecision:
+                top: float | None = None, also: tuple = (), roof: tuple | None = None) -> SizeDecision:
     """The size class from each class's fit cost (``class_costs``, lower is better) and the
     class of the size-type code read on the container (``code_class``, or None).
 
@@ -96,7 +157,12 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
 
     ``also``: the class costs of the same evidence fitted at other headings the container
     may have (``decide_one``); the geometry decides the length (height) only where it
-    decides the same at every one of them, with the smallest of their margins."""
+    decides the same at every one of them, with the smallest of their margins.
+
+    ``roof``: ``roof_height``'s (median, standard error, views).  Where the fit leaves the
+    height undecided, the roof edge decides it when its median stands at least
+    ``ROOF_SIGNIFICANCE`` standard errors from ``ROOF_MIDWAY`` (high cube above, standard
+    below)."""
     costs = {k: float(v) for k, v in class_costs.items() if k in SIZE_CLASSES}
     if not costs:
         raise ValueError("no size class was fitted")
@@ -120,11 +186,16 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
             hgt_decided = False  # points above any standard roof
         elif geo_hc and top < ROOF_MIDWAY:
             hgt_weak = True
+    if not hgt_decided and roof is not None:
+        z = (roof[0] - ROOF_MIDWAY) / max(roof[1], 1e-6)
+        if abs(z) >= ROOF_SIGNIFICANCE:
+            hgt_decided, geo_hc, hgt_weak = True, z > 0, False
     if code_class not in SIZE_CLASSES:
         # a length left unknown is drawn as the shortest box of the height: every
         # container is at least that long behind the end face that was seen
-        cls = best if len_decided else class_of("20ft", geo_hc)
-        return SizeDecision(cls if cls in costs else best, "geometry", len_decided, hgt_decided, m_all, m_len, m_hgt)
+        cls = class_of(geo_len if len_decided else "20ft", geo_hc)
+        return SizeDecision(cls if cls in costs else best, "geometry", len_decided, hgt_decided, m_all, m_len, m_hgt,
+                            roof=roof)
     code_len, code_hc = length_of(code_class), is_high_cube(code_class)
     if hgt_weak and not code_hc:
         hgt_decided = False  # the code's standard against the fit's unsupported high cube
@@ -142,7 +213,7 @@ def decide_size(class_costs: dict, code_class: str | None = None, flat: float = 
         source = "both"
     else:
         source = "code"
-    return SizeDecision(cls, source, True, True, m_all, m_len, m_hgt, code_class, conflict)
+    return SizeDecision(cls, source, True, True, m_all, m_len, m_hgt, code_class, conflict, roof)
 
 
 def seen_end(fit: Cuboid, observations: list) -> np.ndarray:
@@ -213,6 +284,14 @@ def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit:
     also = tuple(m.class_costs for m in more if m is not None and m.class_costs
                  and min(m.class_costs.values()) <= best * (1 + FLAT_SHARE) + 1e-9)
     dec = decide_size(res.class_costs, code_class, top=top, also=also)
+    if not decide_size(res.class_costs, None, top=top, also=also).height_known:
+        # the fit leaves the height open: the roof edge the track boxes show, over the
+        # footprint of the box this decision would keep
+        box = res.alternatives[dec.size_class]
+        roof = roof_height(box if (dec.size_class != fit.size_class or axes_across(box.yaw, fit.yaw)) else fit,
+                           observations, occluders)
+        if roof is not None:
+            dec = decide_size(res.class_costs, code_class, top=top, also=also, roof=roof)
     # The decided class's fit among the others (the earlier fit was a candidate) where
     # it turns the box: a face that the fit without occluders took for a long side,
     # since the track boxes did not show the rest hidden behind a neighbour, turns to
@@ -325,4 +404,7 @@ def size_fields(dec: SizeDecision, end) -> dict:
             "size_code_conflict": bool(dec.code_conflict),
             "length": length_of(dec.size_class) if dec.length_known else "unknown",
             "height": ("high_cube" if is_high_cube(dec.size_class) else "standard") if dec.height_known else "unknown",
-            "end_face": None if dec.length_known else [round(float(v), 4) for v in end]}
+            "end_face": None if dec.length_known else [round(float(v), 4) for v in end],
+            "roof_height_m": r(dec.roof[0]) if dec.roof else None,
+            "roof_height_se_m": None if not dec.roof else round(float(dec.roof[1]), 4),
+            "roof_views": dec.roof[2] if dec.roof else None}
