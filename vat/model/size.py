@@ -7,9 +7,10 @@ A class is two things, decided apart: the length (20 ft, 6.06 m, or 40 ft, 12.19
 height (standard, 2.59 m, or high cube, 2.90 m).  The geometry decides one of them when the
 best class of the other value costs more than ``FLAT_SHARE`` (5 %) above the best (and, for
 the height, the points' top agrees: ``decide_size``): within that share, fits explain the evidence as well as each other (the same share
-makes a fit's position uncertainty, ``Cuboid.uncertainty_m``).  A door end seen head-on
-between neighbours shows nothing of the length; a face whose top edge was never seen
-nothing of the height.
+makes a fit's position uncertainty, ``Cuboid.uncertainty_m``).  Where the fit leaves the
+height open, the roof edge that the track boxes' tops show decides it (``roof_height``).  A
+door end seen head-on between neighbours shows nothing of the length; a face whose top edge
+was never seen nothing of the height.
 
 The code (``22G1``: 20 ft standard, ``45G1``: 40 ft high cube, ...) then overrules the
 geometry on what the geometry left undecided, and confirms what it decided where it
