@@ -644,6 +644,53 @@ def test_a_model_absorbed_brings_only_its_points_on_the_bigger_container():
     assert len(out) == 1 and len(given) == 1 and len(given[0]) == 350
 
 
+def test_a_model_fitted_to_a_neighbours_points_is_refitted_from_its_own_or_dropped():
+    """A track seen beside a bigger model's track (one camera showed both apart) whose
+    fitted points lie on that model's footprint shows another container through a box that
+    took in the neighbour: it is refitted from its points off the neighbour, makes no model
+    where too few are left, and is kept as it was where it carries an identity."""
+    from vat.model import Cuboid
+    from vat.model.merge import _absorb_supported
+    rng = np.random.default_rng(6)
+    L = SIZE_CLASSES["40ft"][0]
+
+    def cuboid(centre, yaw, cls, n):
+        return Cuboid(np.array([*centre, 1.3]), yaw, cls, SIZE_CLASSES[cls], 0.0, 1.0, 0.02, 0.1, n)
+    big = cuboid((4.0 + L / 2, 0.0), 0.0, "40ft", 300)  # door end at x = 4, y in [-1.22, 1.22]
+    pts_big = np.c_[np.full(300, 4.0), rng.uniform(-1.1, 1.1, 300), rng.uniform(0.2, 2.5, 300)]
+    on = np.c_[np.full(30, 4.0), rng.uniform(-1.0, 1.0, 30), rng.uniform(0.2, 2.5, 30)]
+    own = np.c_[np.full(25, 4.0), rng.uniform(1.6, 3.6, 25), rng.uniform(0.2, 2.5, 25)]  # the next door end
+    across = cuboid((5.2, 0.0), np.pi / 2, "20ft", 30)  # the neighbour's points fitted as a long side
+    refit = cuboid((4.0 + L / 2, 2.6), 0.0, "40ft", 25)
+    given = []
+
+    def fit_group(g, avoid=None, points=None):
+        given.append((list(g), None if points is None else len(points)))
+        if points is not None and len(points) < 20:
+            return None, None
+        return (refit if g == [1] else big), points
+
+    for pts_small, ident, n_out, refitted in ((on, None, 1, None), (np.concatenate([on, own]), None, 2, 25),
+                                             (on, 7, 2, None)):
+        tracks = [TrackCloud("c2:40", pts_big, np.arange(300), []),
+                  TrackCloud("c2:36", pts_small, np.arange(300, 300 + len(pts_small)), [])]
+        tracks[1].tag_id, tracks[1].tag_votes = ident, ({ident: 3} if ident is not None else {})
+        given.clear()
+        dropped = []
+        out = _absorb_supported([([0], big, pts_big), ([1], across, pts_small)], tracks, fit_group,
+                                apart={(0, 1)}, dropped=dropped)
+        assert len(out) == n_out and all(g != [0, 1] for g, _, _ in out)
+        assert dropped == ([[1]] if n_out == 1 else [])
+        if refitted:
+            assert given[0] == ([1], refitted) and next(f for g, f, _ in out if g == [1]) is refit
+        if ident is not None:
+            assert given == [] and out[1][1] is across
+    # not seen apart: the small model joins the bigger one, as before
+    out = _absorb_supported([([0], big, pts_big), ([1], across, on)], tracks[:1] + [TrackCloud("c1:2", on, [], [])],
+                            fit_group)
+    assert len(out) == 1 and sorted(out[0][0]) == [0, 1]
+
+
 def test_sparse_tracks_that_read_one_tag_are_one_container():
     """Three cameras' tracks of a door end far from the lane, 16 to 24 points each: none
     fits alone, nor do their sparse points join them.  Each read the same tag in three

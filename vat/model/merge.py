@@ -248,7 +248,8 @@ def _group_identity(tracks, g) -> list:
     return [tag, code]
 
 
-def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10, support=0.5, interpenetrate=0.3):
+def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10, support=0.5, interpenetrate=0.3,
+                      dropped=None):
     """A smaller model most of whose points lie on a bigger model (inside its footprint
     grown by ``margin``, less than a tight row's gap) is part of that container: a small
     track's partial view fitted on its own lands beside the container it shows.  Of its
@@ -260,7 +261,16 @@ def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10,
     containers on the ground cannot stand in one place; tight rows do not overlap at all),
     with all its points.  ``fit_group(group, points=None)``: the group's fit and points
     (from ``points`` where given).  Not across different identities, nor between tracks
-    ``seen_apart``."""
+    ``seen_apart``.
+
+    A smaller model most of whose points lie on a bigger one whose tracks it was seen apart
+    from shows another container, but was fitted to that bigger one's points: its boxes
+    took in the neighbour behind or beside the container they show (in a row side by side,
+    a door end's box drifting over the next door end).  A point inside a container's
+    footprint is no evidence of another container standing beside it, so the smaller
+    model is refitted from its points off the bigger one, and where too few are left, and
+    it carries no identity of its own, it makes no model.  ``dropped`` (a list), where
+    given, gets the groups dropped so."""
     changed = True
     while changed:
         changed = False
@@ -273,9 +283,20 @@ def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10,
                 supported = on_big.mean() >= support
                 if not supported and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate:
                     continue
-                if (_identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big))
-                        or _groups_apart(apart, g_small, g_big)):
+                if _identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big)):
                     continue
+                if _groups_apart(apart, g_small, g_big):
+                    if not supported or any(v is not None for v in _group_identity(tracks, g_small)):
+                        continue
+                    fit, p = fit_group(g_small, points=pts[~on_big])
+                    if fit is None:
+                        if dropped is not None:
+                            dropped.append(g_small)
+                        del fitted[a]
+                    else:
+                        fitted[a] = (g_small, fit, p)
+                    changed = True
+                    break
                 g = g_big + g_small
                 fit, p = fit_group(g, points=np.concatenate([pts_big, pts[on_big]]) if supported else None)
                 if fit is None:

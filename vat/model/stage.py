@@ -150,8 +150,10 @@ def build_models(tracks: list[TrackCloud], ground_z: float, cfg: ModelConfig, lo
     fates[none_fit] = sum(1 for f in fitted if f[1] is None) - fates[few]
     fitted = [f for f in fitted if f[1] is not None]
     n_fitted = len(fitted)
-    fitted = _absorb_supported(fitted, tracks, fit_group, apart)
-    fates["part of a bigger model"] = n_fitted - len(fitted)
+    lent = []  # groups fitted to a neighbour's points only
+    fitted = _absorb_supported(fitted, tracks, fit_group, apart, dropped=lent)
+    fates["part of a bigger model"] = n_fitted - len(fitted) - len(lent)
+    fates["fitted to the points of a neighbour seen apart"] = len(lent)
     n_fitted = len(fitted)
     fitted = _drop_non_containers(fitted, tracks, ground_z, clouds=cleaned)
     fates["no container (lower than one, or unplaced beside a placed one)"] = n_fitted - len(fitted)
