@@ -268,8 +268,9 @@ def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10,
     took in the neighbour behind or beside the container they show (in a row side by side,
     a door end's box drifting over the next door end).  A point inside a container's
     footprint is no evidence of another container standing beside it, so the smaller
-    model is refitted from its points off the bigger one, and where too few are left, and
-    it carries no identity of its own, it makes no model.  ``dropped`` (a list), where
+    model is refitted from its points off the bigger one, and where no fit is left (too few
+    points, or no cuboid explains them) and it carries no identity of its own, it makes no
+    model.  ``dropped`` (a list), where
     given, gets the groups dropped so."""
     changed = True
     while changed:
@@ -277,16 +278,17 @@ def _absorb_supported(fitted, tracks, fit_group, apart=frozenset(), margin=0.10,
         fitted.sort(key=lambda f: f[1].n_points, reverse=True)
         for a in range(len(fitted) - 1, 0, -1):
             g_small, fit_small, pts = fitted[a]
+            ident_small = _group_identity(tracks, g_small)
             for b in range(a):
                 g_big, fit_big, pts_big = fitted[b]
                 on_big = fit_big.contains_xy(pts[:, :2], margin)
                 supported = on_big.mean() >= support
                 if not supported and _footprint_iou(fit_big, fit_small, of_smaller=True) <= interpenetrate:
                     continue
-                if _identity_conflict(_group_identity(tracks, g_small), _group_identity(tracks, g_big)):
+                if _identity_conflict(ident_small, _group_identity(tracks, g_big)):
                     continue
                 if _groups_apart(apart, g_small, g_big):
-                    if not supported or any(v is not None for v in _group_identity(tracks, g_small)):
+                    if not supported or any(v is not None for v in ident_small):
                         continue
                     fit, p = fit_group(g_small, points=pts[~on_big])
                     if fit is None:
