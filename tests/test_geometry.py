@@ -129,6 +129,31 @@ def test_footprint_overlap_area():
     assert convex_overlap_area(a, footprint([0, 0], 1.0, 1.0, np.pi / 4)) == pytest.approx(1.0)  # inside
 
 
+def test_footprints_of_many_centres_are_each_ones_footprint():
+    from vat.geometry import footprint, footprints
+    ctr = np.random.default_rng(2).uniform(-50, 50, (20, 2))
+    many = footprints(ctr, 12.192, 2.438, 0.7321)
+    assert all((many[i] == footprint(c, 12.192, 2.438, 0.7321)).all() for i, c in enumerate(ctr))  # the same floats
+
+
+def test_convex_polygons_apart_only_where_they_share_no_area():
+    from vat.geometry import convex_overlap_area, convex_polygons_apart, footprint
+    rng = np.random.default_rng(11)
+    a = footprint([0, 0], 12.19, 2.44, 0.3)
+    bs = np.array([footprint(rng.uniform(-9, 9, 2), float(rng.choice([6.06, 12.19])), 2.44, rng.uniform(-np.pi, np.pi))
+                   for _ in range(400)])
+    apart = convex_polygons_apart(a, bs)
+    areas = np.array([convex_overlap_area(a, b) for b in bs])
+    assert (areas[apart] == 0).all()  # never apart where they overlap
+    assert apart.sum() > 100 and (~apart & (areas == 0)).sum() < 0.1 * len(bs)  # and apart where they do not, mostly
+    # either winding; touching is not apart
+    assert not convex_polygons_apart(a, a[::-1][None])[0]
+    assert not convex_polygons_apart(footprint([0, 0], 2, 2, 0), footprint([2, 0], 2, 2, 0)[None])[0]
+    assert convex_polygons_apart(footprint([0, 0], 2, 2, 0), footprint([2.01, 0], 2, 2, 0)[None])[0]
+    many = np.array([footprint(c, 6.06, 2.44, 0.2) for c in rng.uniform(-9, 9, (7, 2))])
+    assert (convex_polygons_apart(many, bs) == np.array([convex_polygons_apart(m, bs) for m in many])).all()
+
+
 def test_polygon_area():
     from vat.geometry import footprint, polygon_area
     assert polygon_area(footprint([3, -2], 6.058, 2.438, 0.7)) == pytest.approx(6.058 * 2.438)

@@ -93,6 +93,39 @@ def test_hidden_by_in_blocks_is_the_same_test(monkeypatch):
     assert (C.hidden_by(eyes, pts, occ) == whole).all() and whole.any()
 
 
+def test_hides_any_is_hidden_by_any(monkeypatch):
+    import vat.model.cuboid as C
+    rng = np.random.default_rng(9)
+    eyes = np.c_[rng.uniform(-10, 10, (9, 2)), rng.uniform(0.3, 1.5, 9)]
+    pts = np.c_[rng.uniform(-10, 10, (500, 2)), rng.uniform(0.0, 3.5, 500)]
+    monkeypatch.setattr(C, "HIDES_ANY_BLOCK", 9 * 23)  # blocks of 23 points
+    seen = 0
+    for _ in range(40):
+        occ = [Occluder(tuple(rng.uniform(-14, 14, 2)), float(rng.uniform(-np.pi, np.pi)), (6.06, 2.44, 2.59), 0.0)]
+        some = pts[rng.choice(len(pts), int(rng.integers(1, 60)), replace=False)]
+        want = bool(hidden_by(eyes, some, occ).any())
+        assert C.hides_any(eyes, some, occ) is want
+        seen += want
+    assert 5 < seen < 35  # both answers were asked for
+
+
+def test_interpenetration_clips_only_the_footprints_that_touch(monkeypatch):
+    import vat.model.cuboid as C
+    from vat.model import interpenetration
+    rng = np.random.default_rng(12)
+    fp = footprint([0, 0], 12.19, 2.44, 0.1)
+    others = [footprint(rng.uniform(-8, 8, 2), 6.06, 2.44, rng.uniform(-0.3, 0.3)) for _ in range(30)]
+    calls = []
+    clip = C.convex_overlap_area
+    monkeypatch.setattr(C, "convex_overlap_area", lambda a, b: calls.append(1) or clip(a, b))
+    want = sum(max(0.0, clip(fp, o) / min(C.polygon_area(fp), C.polygon_area(o)) - C.OVERLAP_TOLERANCE) for o in others)
+    calls.clear()
+    got = interpenetration(fp, others)
+    assert got == pytest.approx(want, rel=1e-12) and got > 0
+    assert len(calls) < len(others) / 2  # the apart ones were not clipped
+    assert interpenetration(fp, np.array(others)) == got and interpenetration(fp, []) == 0.0
+
+
 def test_a_point_on_a_wall_facing_away_from_every_camera():
     from vat.model.cuboid import _seen_through
     rng = np.random.default_rng(3)

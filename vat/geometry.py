@@ -273,6 +273,16 @@ def footprint(center_xy, length, width, yaw) -> np.ndarray:
     return box_corners([center_xy[0], center_xy[1], 0.0], (length, width, 0.0), yaw)[:4, :2]
 
 
+def footprints(centres_xy, length, width, yaw) -> np.ndarray:
+    """``footprint`` of a box at each of the centres (C, 2): (C, 4, 2), every corner the
+    same float ``footprint`` gives for that centre alone."""
+    ctr = np.asarray(centres_xy, float).reshape(-1, 2)
+    xs = np.array([-1, 1, 1, -1]) * length / 2
+    ys = np.array([-1, -1, 1, 1]) * width / 2
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([ctr[:, :1] + c * xs - s * ys, ctr[:, 1:] + s * xs + c * ys], axis=2)
+
+
 def convex_overlap_area(a, b) -> float:
     """Area (m^2) of the intersection of two convex polygons ((N, 2) vertices,
     counter-clockwise, e.g. footprints): ``a`` clipped by each edge of ``b``."""
@@ -295,6 +305,37 @@ def convex_overlap_area(a, b) -> float:
             if (sc >= 0) != (sn >= 0):
                 out.append(cur + (nxt - cur) * (sc / (sc - sn)))
     return polygon_area(np.array(out)) if len(out) >= 3 else 0.0
+
+
+def convex_polygons_apart(a, bs, gap: float = 1e-9) -> np.ndarray:
+    """Whether convex polygon ``a`` ((N, 2), or C of them (C, N, 2)) and each of ``bs``
+    ((M, K, 2)) lie apart: (M,), or (C, M).  Apart: a line along an edge of one has every
+    vertex of the other beyond it by more than ``gap`` (m; the separating axis theorem:
+    two convex polygons are disjoint exactly when such an edge exists).  Polygons that
+    touch or overlap are not apart, so their overlap is 0 wherever this says True.  Either
+    winding."""
+    a = np.asarray(a, float)
+    one = a.ndim == 2
+    A = a[None] if one else a
+    B = np.asarray(bs, float).reshape(-1, *np.shape(bs)[-2:])
+
+    def edges(P):  # (.., n, 2) edge vectors, their lengths, and +1 where inside is left (counter-clockwise)
+        nxt = np.r_[1:P.shape[-2], 0]
+        e = P[..., nxt, :] - P
+        turn = np.sign(np.sum(P[..., 0] * P[..., nxt, 1] - P[..., 1] * P[..., nxt, 0], axis=-1))
+        return e, np.linalg.norm(e, axis=-1), turn
+
+    def beyond(P, eP, nP, tP, Q):  # some edge of each P (.., n) has every vertex of Q (.., k) outside it
+        d = Q[..., None, :, :] - P[..., :, None, :]  # (.., n, k, 2)
+        left = tP[..., None, None] * (eP[..., :, None, 0] * d[..., 1] - eP[..., :, None, 1] * d[..., 0])
+        return (left < -gap * nP[..., None]).all(axis=-1).any(axis=-1)
+
+    eA, nA, tA = edges(A)
+    eB, nB, tB = edges(B)
+    Ab, Bb = A[:, None], B[None]  # (C, 1, n, 2), (1, M, k, 2)
+    out = (beyond(Ab, eA[:, None], nA[:, None], tA[:, None], Bb)
+           | beyond(Bb, eB[None], nB[None], tB[None], Ab))
+    return out[0] if one else out
 
 
 def point_polygon_distance(p, poly) -> float:

@@ -6,7 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import box_corners, convex_overlap_area, footprint, polygon_area, transform_points
+from ..geometry import (box_corners, convex_overlap_area, convex_polygons_apart, footprint, footprints, polygon_area,
+                        transform_points)
 from ..iso6346 import SIZE_CLASSES
 from .clouds import Observation
 
@@ -198,7 +199,27 @@ def hidden_by(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
     eyes, pts = np.asarray(eyes, float), np.asarray(pts, float)
     block = max(1, HIDDEN_BLOCK // max(len(eyes), 1))
     if len(pts) > block:
-        return np.concatenate([hidden_by(eyes, pts[i:i + block], occluders) for i in range(0, len(pts), block)], axis=1)
+        return np.concatenate([_hidden_block(eyes, pts[i:i + block], occluders) for i in range(0, len(pts), block)],
+                              axis=1)
+    return _hidden_block(eyes, pts, occluders)
+
+
+HIDES_ANY_BLOCK = 1 << 15
+"""Segments per block of ``hides_any``: small, so that an occluder hiding something is
+told after a block or two, large enough that a block's numpy calls outweigh their overhead."""
+
+
+def hides_any(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> bool:
+    """``hidden_by(eyes, pts, occluders).any()``, the points taken a block at a time and
+    stopping at the first hidden segment (the test runs on each block as ``hidden_by`` runs
+    on it, so the answer is the same)."""
+    eyes, pts = np.asarray(eyes, float), np.asarray(pts, float)
+    block = max(1, HIDES_ANY_BLOCK // max(len(eyes), 1))
+    return any(_hidden_block(eyes, pts[i:i + block], occluders).any() for i in range(0, len(pts), block))
+
+
+def _hidden_block(eyes: np.ndarray, pts: np.ndarray, occluders: list) -> np.ndarray:
+    """``hidden_by`` on one block of points."""
     out = np.zeros((len(eyes), len(pts)), bool)
     both = np.concatenate([eyes, pts])
     span_lo, span_hi = both.min(axis=0), both.max(axis=0)  # every segment lies in this box
@@ -468,16 +489,43 @@ def axes_across(yaw_a: float, yaw_b: float) -> bool:
     return bool(abs(np.sin(yaw_a - yaw_b)) > np.sin(np.radians(45)))
 
 
-def interpenetration(fp: np.ndarray, others: list) -> float:
+def interpenetration(fp: np.ndarray, others) -> float:
     """How far a footprint stands inside others: the sum over ``others`` of the overlap's
-    share of the smaller footprint, less ``OVERLAP_TOLERANCE``, where positive."""
-    a = polygon_area(fp)
-    out = 0.0
-    for o in others:
-        if np.linalg.norm(fp.mean(axis=0) - o.mean(axis=0)) > OVERLAP_REACH_M:
-            continue
-        share = convex_overlap_area(fp, o) / max(min(a, polygon_area(o)), 1e-9)
-        out += max(0.0, share - OVERLAP_TOLERANCE)
+    share of the smaller footprint, less ``OVERLAP_TOLERANCE``, where positive.  ``others``:
+    footprints, or an (M, 4, 2) array of them."""
+    return float(interpenetrations(np.asarray(fp, float)[None], others)[0])
+
+
+def interpenetrations(fps: np.ndarray, others) -> np.ndarray:
+    """``interpenetration`` of each of the footprints ``fps`` (C, N, 2): (C,).  Only the
+    pairs that touch are clipped (``convex_polygons_apart`` tells the others, whose overlap
+    is 0, all at once; in a row of neighbours most candidates touch none), in the order of
+    ``others``, so each sum is the one clipping every pair would give."""
+    out = np.zeros(len(fps))
+    if not len(others) or not len(fps):
+        return out
+    try:
+        stack = np.asarray(others, float)
+    except ValueError:  # footprints of different vertex counts
+        stack = None
+    if stack is not None and stack.ndim == 3:
+        touch = ~convex_polygons_apart(fps, stack)
+    else:
+        touch = np.ones((len(fps), len(others)), bool)
+    areas: dict = {}
+    for i in np.nonzero(touch.any(axis=1))[0]:
+        fp = fps[i]
+        a = polygon_area(fp)
+        total = 0.0
+        for m in np.nonzero(touch[i])[0]:
+            o = others[m]
+            if np.linalg.norm(fp.mean(axis=0) - o.mean(axis=0)) > OVERLAP_REACH_M:
+                continue
+            if m not in areas:
+                areas[m] = polygon_area(o)
+            share = convex_overlap_area(fp, o) / max(min(a, areas[m]), 1e-9)
+            total += max(0.0, share - OVERLAP_TOLERANCE)
+        out[i] = total
     return out
 
 
@@ -534,10 +582,12 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < AVOID_REACH_M]
     occluders = [o for o in (occluders or []) if np.linalg.norm(np.asarray(o.centre_xy) - mid) < AVOID_REACH_M]
 
+    avoid_stack = np.asarray(avoid, float) if avoid and len({np.shape(a) for a in avoid}) == 1 else avoid
+
     def penalties(centres, yaw, size) -> np.ndarray:
         if not avoid:
             return np.zeros(len(centres))
-        return np.array([AVOID_WEIGHT * interpenetration(footprint(c, size[0], size[1], yaw), avoid) for c in centres])
+        return AVOID_WEIGHT * interpenetrations(footprints(centres, size[0], size[1], yaw), avoid_stack)
 
     def totals(centres, yaw, size) -> np.ndarray:
         """(C,) the fit's cost at each of the centres (C, 2), for one yaw and size."""
@@ -593,8 +643,8 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
         samples = np.concatenate([_fine_weights(box_corners([c[0], c[1], ground_z], SIZE_CLASSES[k], y))
                                   @ box_corners([c[0], c[1], ground_z], SIZE_CLASSES[k], y) for c, y, k in shortlist])
         # a candidate may slide by half its length: grow each sample set by that much
-        occluders = [o for o in occluders_given if len(eyes_all)
-                     and hidden_by(eyes_all, _spread(samples, shortlist), [o]).any()]
+        spread = _spread(samples, shortlist)
+        occluders = [o for o in occluders_given if len(eyes_all) and hides_any(eyes_all, spread, [o])]
     shortlist = [(total(ctr, yaw, SIZE_CLASSES[cls]), ctr, yaw, cls) for ctr, yaw, cls in shortlist]
 
     # every class refined (per_class): slide in steps of twice SLIDE_STEP_M, which the

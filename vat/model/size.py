@@ -26,7 +26,7 @@ import numpy as np
 
 from ..geometry import box_corners, heading_error_deg
 from ..iso6346 import SIZE_CLASSES
-from .cuboid import AVOID_REACH_M, FLAT_SHARE, Cuboid, Occluder, _fine_weights, axes_across, fit_cuboid, hidden_by
+from .cuboid import AVOID_REACH_M, FLAT_SHARE, Cuboid, Occluder, _fine_weights, axes_across, fit_cuboid, hidden_by, hides_any
 
 
 def length_of(size_class: str) -> str:
@@ -250,7 +250,7 @@ def _may_hide(o: Occluder, fit: Cuboid, observations: list) -> bool:
     big = _could_fill(fit, SizeDecision(fit.size_class, "geometry", False, False, None, None, None), observations)
     corners = box_corners([big.centre_xy[0], big.centre_xy[1], big.ground_z], big.size, big.yaw)
     eyes = np.array([ob.centre for ob in observations[:: max(1, len(observations) // 24)]])
-    return bool(hidden_by(eyes, _fine_weights(corners) @ corners, [o]).any())
+    return hides_any(eyes, _fine_weights(corners) @ corners, [o])
 
 
 def decide_one(pts: np.ndarray, observations: list, code_class: str | None, fit: Cuboid, ground_z: float,
