@@ -283,6 +283,21 @@ def test_a_shared_object_reaches_every_task_once_sent(two_workers):
     assert here.map(_lookup, [(table, 3)], log=lambda *a: None)[0][0] == 30
 
 
+def test_triangulation_on_two_workers_gives_the_points_of_one_process(two_workers, monkeypatch):
+    import importlib
+    T = importlib.import_module("vat.reconstruct.triangulate")  # the package exports the function by that name
+    from vat.config import ReconstructConfig
+    from test_reconstruct import triangulation_toy
+    images, comps, cams, rigid, centres = triangulation_toy()
+    comps = comps * 4
+    monkeypatch.setattr(T, "OBSERVATIONS_PER_TASK", 9)  # three tracks a task
+    opts = {"tri_max_error_px": 4.0, "max_depth_m": 25.0}
+    here = T.triangulate(images, comps, cams, rigid, centres, ReconstructConfig(), opts, log=lambda *a: None)
+    there = T.triangulate(images, comps, cams, rigid, centres, ReconstructConfig(), opts, log=lambda *a: None,
+                          workers=two_workers)
+    assert len(here) == 8 and all((a[0] == b[0]).all() and (a[1] == b[1]).all() for a, b in zip(here, there))
+
+
 def test_simulate_renders_the_same_survey_on_two_workers_as_on_one(tmp_path):
     from vat.simulate import simulate
     from vat.config import scene_path

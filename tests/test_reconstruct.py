@@ -395,15 +395,13 @@ def test_cross_track_pairs_pair_the_views_where_one_tracks_points_fall_in_the_ot
     assert _cross_track_pairs(images, tracks, pts[:9], survey, opts) == []
 
 
-def test_triangulation_keeps_one_observation_per_image_and_drops_far_points():
-    """Each feature track: the point from pycolmap's RANSAC under the fixed poses, then in
-    each image only the observation closest to the point's projection (a second feature
-    3 px off is dropped), and a point farther than ``max_depth_m`` from every camera is
-    left out."""
+def triangulation_toy():
+    """Three pinhole views 1 m apart of a point 6 m away (seen twice in the middle view, the
+    second time 3 px off) and one 18 m away: (images, feature tracks, cameras, rigid,
+    centres)."""
     import pycolmap
     from vat.geometry import make_T
     from vat.reconstruct.features import ImageData
-    from vat.reconstruct.triangulate import triangulate
     cam = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[400.0, 400.0, 320.0, 240.0])
     near, far = np.array([0.2, -0.1, 6.0]), np.array([0.0, 0.5, 18.0])
     images, rigid, centres = [], [], []
@@ -416,14 +414,43 @@ def test_triangulation_keeps_one_observation_per_image_and_drops_far_points():
         rigid.append(pycolmap.Rigid3d(im.cfw[:3, :]))
         centres.append([x, 0.0, 0.0])
     comps = [np.array([[0, 0], [1, 0], [1, 2], [2, 0]]), np.array([[0, 1], [1, 1], [2, 1]])]
+    return images, comps, {"c1": cam}, rigid, np.array(centres)
+
+
+def test_triangulation_keeps_one_observation_per_image_and_drops_far_points():
+    """Each feature track: the point from pycolmap's RANSAC under the fixed poses, then in
+    each image only the observation closest to the point's projection (a second feature
+    3 px off is dropped), and a point farther than ``max_depth_m`` from every camera is
+    left out."""
+    from vat.reconstruct.triangulate import triangulate
+    images, comps, cams, rigid, centres = triangulation_toy()
+    near = np.array([0.2, -0.1, 6.0])
     opts = {"tri_max_error_px": 4.0, "max_depth_m": 15.0}
-    pts = triangulate(images, comps, {"c1": cam}, rigid, np.array(centres), ReconstructConfig(), opts, log=lambda *a: None)
+    pts = triangulate(images, comps, cams, rigid, centres, ReconstructConfig(), opts, log=lambda *a: None)
     assert len(pts) == 1
     X, obs = pts[0]
     assert np.allclose(X, near, atol=0.05) and obs.tolist() == [[0, 0], [1, 0], [2, 0]]
     opts["max_depth_m"] = 25.0
-    assert len(triangulate(images, comps, {"c1": cam}, rigid, np.array(centres), ReconstructConfig(), opts,
-                           log=lambda *a: None)) == 2
+    assert len(triangulate(images, comps, cams, rigid, centres, ReconstructConfig(), opts, log=lambda *a: None)) == 2
+
+
+def test_triangulation_runs_hold_a_budget_of_observations_or_one_longer_track():
+    from vat.reconstruct.triangulate import _runs
+    runs = _runs([3, 4, 2, 50, 1, 1, 6], 8)
+    assert [list(r) for r in runs] == [[0, 1], [2], [3], [4, 5, 6]]
+    assert _runs([], 8) == [] and [list(r) for r in _runs([9], 8)] == [[0]]
+
+
+def test_triangulation_in_runs_of_any_length_gives_the_same_points(monkeypatch):
+    import importlib
+    T = importlib.import_module("vat.reconstruct.triangulate")  # the package exports the function by that name
+    images, comps, cams, rigid, centres = triangulation_toy()
+    comps = comps * 3  # six tracks
+    opts = {"tri_max_error_px": 4.0, "max_depth_m": 25.0}
+    whole = T.triangulate(images, comps, cams, rigid, centres, ReconstructConfig(), opts, log=lambda *a: None)
+    monkeypatch.setattr(T, "OBSERVATIONS_PER_TASK", 1)  # a task per track
+    one = T.triangulate(images, comps, cams, rigid, centres, ReconstructConfig(), opts, log=lambda *a: None)
+    assert len(whole) == 6 and all((a[0] == b[0]).all() and (a[1] == b[1]).all() for a, b in zip(whole, one))
 
 
 def test_feature_tracks_are_the_match_graphs_connected_components():

@@ -255,7 +255,8 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
 
     # 3a. first triangulation (also what the cross-track pairs are found from)
     t0 = time.perf_counter()
-    pts = triangulate(images, build_feature_tracks(images, matches), pc_cameras, rigid, centres, cfg, opts, log)
+    pts = triangulate(images, build_feature_tracks(images, matches), pc_cameras, rigid, centres, cfg, opts, log,
+                      workers)
     timings["triangulation"] = time.perf_counter() - t0
 
     # 2b. cross-camera (and cross-track) pairs
@@ -268,7 +269,7 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
     # 3b. triangulate everything
     t0 = time.perf_counter()
     comps = build_feature_tracks(images, matches)
-    pts = triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log)
+    pts = triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log, workers)
     timings["triangulation"] += time.perf_counter() - t0
     log(f"reconstruct: {len(comps)} feature tracks, {len(pts)} points triangulated "
         f"(min angle {cfg.min_tri_angle_deg:g} deg)")

@@ -4,7 +4,6 @@ poses."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
@@ -41,40 +40,90 @@ def build_feature_tracks(images, matches):
     return out
 
 
-def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print):
+OBSERVATIONS_PER_TASK = 20000
+"""Observations per triangulation task: tracks are cut into runs of about this many (a
+short track takes about 0.1 ms, so a run of them a few hundred ms), and a longer track
+is a task of its own: the RANSAC of one chaining thousands of features over hundreds of
+images (``yard_rows``: 15 806 observations, 7 s) must not hold back the tracks after it."""
+
+
+def _runs(lengths: list[int], budget: int) -> list[range]:
+    """Consecutive runs of the tracks (their observation counts ``lengths``) of at most
+    ``budget`` observations each, or of one track where that alone is more."""
+    runs, start, total = [], 0, 0
+    for k, n in enumerate(lengths):
+        if k > start and total + n > budget:
+            runs.append(range(start, k))
+            start, total = k, 0
+        total += n
+    if start < len(lengths):
+        runs.append(range(start, len(lengths)))
+    return runs
+
+
+def triangulate_chunk(xy: np.ndarray, image: np.ndarray, lengths: np.ndarray, rigid, cams,
+                      min_tri_angle_deg: float, max_error_px: float) -> list:
+    """One task: ``pycolmap.estimate_triangulation`` of each of a run of feature tracks,
+    their observations one after another (keypoints ``xy`` (M, 2) in COLMAP's pixel
+    convention, the image list index of each, ``image`` (M,); ``lengths``: observations per
+    track; flat arrays, since thousands of small ones cost more to send than to
+    triangulate), under the fixed poses ``rigid`` and cameras ``cams`` (per image); per
+    track its point, NaN where it gives none ((n, 3)), and the inlier mask of every
+    observation ((M,), flat again).  Each track's RANSAC is seeded alike, so its answer
+    does not depend on the task it is in."""
+    import pycolmap
+    o = pycolmap.EstimateTriangulationOptions()
+    o.min_tri_angle = math.radians(min_tri_angle_deg)
+    o.residual_type = pycolmap.TriangulationResidualType.REPROJECTION_ERROR
+    o.ransac.max_error = float(max_error_px)
+    o.ransac.random_seed = 0
+    X = np.full((len(lengths), 3), np.nan)
+    inliers = np.zeros(len(image), bool)
+    for k, (s, n) in enumerate(zip(np.r_[0, np.cumsum(lengths)[:-1]].tolist(), lengths.tolist())):
+        ii = image[s:s + n].tolist()
+        res = pycolmap.estimate_triangulation(xy[s:s + n], [rigid[i] for i in ii], [cams[i] for i in ii], o)
+        if res is not None:
+            X[k] = np.asarray(res["xyz"], float).reshape(3)
+            inliers[s:s + n] = np.asarray(res["inliers"], bool)
+    return X, inliers
+
+
+def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print, workers=None):
     """Triangulate every feature track; returns list of (xyz, obs array (k, 2)).
 
     Each track's point and inliers come from ``pycolmap.estimate_triangulation`` (RANSAC
     under the fixed poses); what follows is done on every track's inliers at once: one
     observation per image (the closest to the projection of the point), at least two
     images, a largest angle between their rays of ``cfg.min_tri_angle_deg`` or more, and
-    the nearest camera within ``opts["max_depth_m"]``."""
-    import pycolmap
-    o = pycolmap.EstimateTriangulationOptions()
-    o.min_tri_angle = math.radians(cfg.min_tri_angle_deg)
-    o.residual_type = pycolmap.TriangulationResidualType.REPROJECTION_ERROR
-    o.ransac.max_error = float(opts["tri_max_error_px"])
-    o.ransac.random_seed = 0
+    the nearest camera within ``opts["max_depth_m"]``.  The tracks are triangulated in
+    runs on ``workers`` (:mod:`vat.parallel`; default here, in order)."""
     min_angle = math.radians(cfg.min_tri_angle_deg)
     if not comps:
         return []
+    from ..parallel import Workers
+    workers = workers or Workers.here(log)
     offs = np.cumsum([0] + [len(im.xy) for im in images])
     xy = np.concatenate([im.xy for im in images]) + 0.5  # COLMAP pixel convention
     cams = [pc_cameras[im.cam] for im in images]
+    shared = workers.share(rigid), workers.share(cams)
+    parts = _runs([len(c) for c in comps], OBSERVATIONS_PER_TASK)
+    tasks = []
+    for part in parts:
+        obs = np.concatenate([comps[k] for k in part])
+        tasks.append((xy[offs[obs[:, 0]] + obs[:, 1]], obs[:, 0].copy(), np.array([len(comps[k]) for k in part]),
+                      *shared, float(cfg.min_tri_angle_deg), float(opts["tri_max_error_px"])))
     Xs, kept = [], []
-    t0 = time.perf_counter()
-    for k, obs in enumerate(comps):
-        ii = obs[:, 0]
-        res = pycolmap.estimate_triangulation(xy[offs[ii] + obs[:, 1]], [rigid[i] for i in ii], [cams[i] for i in ii], o)
-        if (k + 1) % 20000 == 0:
-            log(f"reconstruct: triangulated {k + 1}/{len(comps)} feature tracks, {time.perf_counter() - t0:.1f} s")
-        if res is None:
-            continue
-        inl = np.asarray(res["inliers"], bool)
-        if inl.sum() < 2:
-            continue
-        Xs.append(np.asarray(res["xyz"], float).reshape(3))
-        kept.append(obs[inl])
+    for part, (X_part, inl_part) in zip(parts, workers.map(triangulate_chunk, tasks, "reconstruct: triangulation",
+                                                           sizes=[len(p) for p in parts], unit="feature tracks")):
+        s = 0
+        for k, X in zip(part, X_part):
+            n = len(comps[k])
+            inl = inl_part[s:s + n]
+            s += n
+            if np.isnan(X[0]) or inl.sum() < 2:
+                continue
+            Xs.append(X)
+            kept.append(comps[k][inl])
     if not Xs:
         return []
     X = np.array(Xs)
