@@ -582,12 +582,10 @@ def fit_cuboid(xyz: np.ndarray, observations: list, ground_z: float, box_weight:
     avoid = [a for a in (avoid or []) if np.linalg.norm(a.mean(axis=0) - mid) < AVOID_REACH_M]
     occluders = [o for o in (occluders or []) if np.linalg.norm(np.asarray(o.centre_xy) - mid) < AVOID_REACH_M]
 
-    avoid_stack = np.asarray(avoid, float) if avoid and len({np.shape(a) for a in avoid}) == 1 else avoid
-
     def penalties(centres, yaw, size) -> np.ndarray:
         if not avoid:
             return np.zeros(len(centres))
-        return AVOID_WEIGHT * interpenetrations(footprints(centres, size[0], size[1], yaw), avoid_stack)
+        return AVOID_WEIGHT * interpenetrations(footprints(centres, size[0], size[1], yaw), avoid)
 
     def totals(centres, yaw, size) -> np.ndarray:
         """(C,) the fit's cost at each of the centres (C, 2), for one yaw and size."""

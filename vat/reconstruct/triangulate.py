@@ -62,7 +62,7 @@ def _runs(lengths: list[int], budget: int) -> list[range]:
 
 
 def triangulate_chunk(xy: np.ndarray, image: np.ndarray, lengths: np.ndarray, rigid, cams,
-                      min_tri_angle_deg: float, max_error_px: float) -> list:
+                      min_tri_angle_deg: float, max_error_px: float) -> tuple[np.ndarray, np.ndarray]:
     """One task: ``pycolmap.estimate_triangulation`` of each of a run of feature tracks,
     their observations one after another (keypoints ``xy`` (M, 2) in COLMAP's pixel
     convention, the image list index of each, ``image`` (M,); ``lengths``: observations per
@@ -106,20 +106,20 @@ def triangulate(images, comps, pc_cameras, rigid, centres, cfg, opts, log=print,
     xy = np.concatenate([im.xy for im in images]) + 0.5  # COLMAP pixel convention
     cams = [pc_cameras[im.cam] for im in images]
     shared = workers.share(rigid), workers.share(cams)
-    parts = _runs([len(c) for c in comps], OBSERVATIONS_PER_TASK)
+    lengths = np.array([len(c) for c in comps])
+    parts = _runs(lengths.tolist(), OBSERVATIONS_PER_TASK)
     tasks = []
     for part in parts:
         obs = np.concatenate([comps[k] for k in part])
-        tasks.append((xy[offs[obs[:, 0]] + obs[:, 1]], obs[:, 0].copy(), np.array([len(comps[k]) for k in part]),
+        tasks.append((xy[offs[obs[:, 0]] + obs[:, 1]], obs[:, 0].copy(), lengths[part.start:part.stop],
                       *shared, float(cfg.min_tri_angle_deg), float(opts["tri_max_error_px"])))
     Xs, kept = [], []
     for part, (X_part, inl_part) in zip(parts, workers.map(triangulate_chunk, tasks, "reconstruct: triangulation",
                                                            sizes=[len(p) for p in parts], unit="feature tracks")):
         s = 0
         for k, X in zip(part, X_part):
-            n = len(comps[k])
-            inl = inl_part[s:s + n]
-            s += n
+            inl = inl_part[s:s + lengths[k]]
+            s += lengths[k]
             if np.isnan(X[0]) or inl.sum() < 2:
                 continue
             Xs.append(X)
