@@ -76,13 +76,14 @@ def test_our_workers_run_with_our_malloc_thresholds(two_workers):
     assert want[1] != "65536"
     assert two_workers.map(_malloc_env, [(0,), (1,)]) == [want, want]
     two_workers.forget()
-    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [want, want]
+    assert two_workers.map(_malloc_env, [(0,), (1,)]) == [want, want]  # on the restarted workers
 
 
 def test_forget_drops_what_the_workers_built(two_workers):
     assert two_workers.map(_cached, [(k,) for k in range(8)]) == list(range(8))
     assert sum(two_workers.client.run(_cache_size).values()) >= 8
     two_workers.forget()
+    assert two_workers.n == 2  # the next stage's first call restarts them
     assert sum(two_workers.client.run(_cache_size).values()) == 0
 
 
@@ -95,9 +96,14 @@ def test_forget_restarts_our_own_workers_and_only_clears_a_cluster_we_joined():
         assert own.n == 2  # started
         before = set(own.client.run(os.getpid).values())
         own.forget()
+        assert set(own.client.run(os.getpid).values()) == before  # not yet: a stage with no tasks pays no restart
+        assert own.map(_square, [(k,) for k in range(6)]) == [k * k for k in range(6)]
         after = set(own.client.run(os.getpid).values())
         assert len(before) == len(after) == 2 and not before & after
-        assert own.map(_square, [(k,) for k in range(6)]) == [k * k for k in range(6)]
+        own.forget()
+        own.forget()  # two stages without tasks in a row: still one restart, at the next task
+        assert set(own.client.run(os.getpid).values()) == after
+        assert own.map(_pid, [(0,)]) and not set(own.client.run(os.getpid).values()) & after
     finally:
         own.close()
     cluster = dd.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0")
@@ -128,8 +134,8 @@ def test_a_restart_that_fails_or_loses_a_worker_gives_the_next_stage_a_new_clust
         old = w.client.scheduler.address
         w.client.restart = _restart_that_times_out
         w.forget()
-        assert w.client is None and any("restarting the workers between stages failed (TimeoutError" in x for x in lines)
         assert w.map(_square, [(k,) for k in range(6)]) == [k * k for k in range(6)]
+        assert any("restarting the workers between stages failed (TimeoutError" in x for x in lines)
         assert w.client.scheduler.address != old and w.n == 2
 
         lines.clear()
@@ -141,8 +147,8 @@ def test_a_restart_that_fails_or_loses_a_worker_gives_the_next_stage_a_new_clust
 
         client.restart = restart_that_loses_one
         w.forget()
-        assert w.client is None and any("1 of 2 workers came back" in x for x in lines)
         assert w.map(_square, [(k,) for k in range(3)]) == [0, 1, 4] and w.n == 2
+        assert any("1 of 2 workers came back" in x for x in lines) and w.client is not client
     finally:
         w.close()
 
@@ -161,8 +167,8 @@ def test_a_restart_whose_workers_run_no_task_gives_the_next_stage_a_new_cluster(
         real_submit = client.submit
         client.submit = lambda fn, *a, **kw: real_submit(time.sleep, 30, pure=False)  # a task that does not come back
         w.forget()
-        assert w.client is None and any("restarting the workers between stages failed (TimeoutError" in x for x in lines)
         assert w.map(_square, [(k,) for k in range(3)]) == [0, 1, 4] and w.client.scheduler.address != old
+        assert any("restarting the workers between stages failed (TimeoutError" in x for x in lines)
     finally:
         w.close()
 

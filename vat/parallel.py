@@ -19,9 +19,10 @@ with one line naming it, and so does a local cluster left with no worker for
 re-run resumes from the stage that stopped.
 
 Between stages the workers of our own local cluster are restarted (fresh processes): a
-process that has run a stage keeps most of what it took from the system, freed or not.  A
-restart that fails or leaves fewer workers than asked for is not trusted: the cluster is
-closed and the next stage starts a new one.
+process that has run a stage keeps most of what it took from the system, freed or not.  The
+restart comes when the next stage sends its first task, so a stage with no tasks and the
+end of the run pay none.  A restart that fails or leaves fewer workers than asked for is not
+trusted: the cluster is closed and that stage starts a new one.
 """
 from __future__ import annotations
 
@@ -146,6 +147,7 @@ class Workers:
         self.inline = inline
         self.client = None
         self._cluster = None
+        self._stale = False  # our local cluster's workers ran a stage since their last restart
 
     @classmethod
     def here(cls, log=print) -> "Workers":
@@ -153,8 +155,13 @@ class Workers:
         return cls(1, log=log, inline=True)
 
     def _start(self):
-        if self.client is not None or self.inline:
+        if self.inline:
             return
+        if self.client is not None:
+            if self._stale:
+                self._restart()
+            if self.client is not None:
+                return
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as e:  # pragma: no cover - dask is a dependency
@@ -261,10 +268,10 @@ class Workers:
         of our own local cluster are restarted (Dask's ``Client.restart``: fresh processes):
         freed memory mostly stays with the process that freed it (``vat run`` on
         ``thesis_sunny``, two workers: peak of all processes 1103 MB with ``_forget`` alone,
-        781 MB with restarts, the same models).  A restart that raises, brings back fewer
-        workers than asked for, or whose workers do not run a first task within
-        ``RESTART_TIMEOUT_S`` closes the cluster, and the next stage starts a new one.  A
-        cluster reached with ``--scheduler`` is someone's to manage: its workers only forget."""
+        781 MB with restarts, the same models).  The restart waits for the next stage that
+        has tasks (the first ``map``, ``share`` or ``n``): a stage with none (``inventory``)
+        and the end of the run (the cluster is closed) cost no restart.  A cluster reached
+        with ``--scheduler`` is someone's to manage: its workers only forget, at once."""
         if self.client is None:
             return
         if self._cluster is None:
@@ -273,6 +280,13 @@ class Workers:
             except Exception:  # a worker that went away has nothing left to forget
                 pass
             return
+        self._stale = True
+
+    def _restart(self) -> None:
+        """The restart ``forget`` asked for.  One that raises, brings back fewer workers than
+        asked for, or whose workers do not run a first task within ``RESTART_TIMEOUT_S``
+        closes the cluster with one line, and the stage starts a new one."""
+        self._stale = False
         try:
             self.client.restart(timeout=RESTART_TIMEOUT_S, wait_for_workers=True)
             alive = len(self.client.scheduler_info().get("workers", {}))
@@ -283,7 +297,7 @@ class Workers:
             why = f"{type(e).__name__}: {e}".strip().rstrip(":")
         if why is not None:
             self.log(f"parallel: restarting the workers between stages failed ({why}); "
-                     "the next stage starts a new local cluster")
+                     "this stage starts a new local cluster")
             try:
                 self.close()  # detaches the client and cluster first, so a failing close leaves us clean
             except Exception:
@@ -292,6 +306,7 @@ class Workers:
     def close(self):
         client, cluster = self.client, self._cluster
         self.client = self._cluster = None
+        self._stale = False
         try:
             if client is not None:
                 client.close()
