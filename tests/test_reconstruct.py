@@ -49,7 +49,7 @@ def test_occluder_votes_hit_what_stands_in_front_of_the_dominant_face():
     X = np.vstack([wall, end, car, ground])
     kind = ["wall"] * 200 + ["end"] * 40 + ["car"] * 40 + ["ground"] * 20
     centres = [np.array([x, 0.0, 0.7]) for x in (-2.0, 0.0, 2.0)]
-    rows = {li: [(i, X[i]) for i in range(len(X))] for li in range(len(centres))}
+    rows = {li: (np.arange(len(X)), X) for li in range(len(centres))}
     votes, seen = _occluder_votes(rows, centres)
     for i, k in enumerate(kind):
         assert seen[i] == 3
@@ -386,8 +386,6 @@ def test_cross_track_pairs_pair_the_views_where_one_tracks_points_fall_in_the_ot
         images.append(im)
     tracks = {("c1", 1): [0, 1], ("c2", 7): [2, 3, 4]}
     pts = [(X, np.array([[0, 0], [1, 1]])) for X in wall]  # every point seen by track A's views
-    images[0].owners = {0: [("c1", 1)]}
-    images[1].owners = {1: [("c1", 1)]}
     opts = {"cross_min_frac": 0.5, "cross_views": 1, "cross_max_angle_deg": 30.0}
     pairs = _cross_track_pairs(images, tracks, pts, survey, opts)
     # views 2 and 3 of B hold A's points; each pairs with A's view nearest in direction; view 4 does not

@@ -28,7 +28,6 @@ class ImageData:
     area: float = 1.0               # image width * height, pixels
     rgb: np.ndarray = None          # (N, 3) uint8 colour at each keypoint (bilinear)
     desc_file: str = None           # where ``desc`` (and ``xy``, ``rays``) wait on disk for the matching tasks
-    owners: dict = None             # feature index -> tracks holding it (see ``owners``)
 
 
 def _enlarge(box, margin, w, h):
@@ -188,15 +187,3 @@ def extract_features(images: list[ImageData], survey: Survey, opts: dict, worksp
         if im.xy is None:
             im.xy, im.rays, im.rgb = np.empty((0, 2)), np.empty((0, 3)), np.empty((0, 3), np.uint8)
             im.desc = np.empty((0, 128), np.float32)
-
-
-def owners(im: ImageData) -> dict:
-    """Feature index -> the tracks whose enlarged box holds it, in ``im.members`` order
-    (built once per image: the inverse of ``members``)."""
-    if im.owners is None:
-        out: dict = {}
-        for key, idx in im.members.items():
-            for f in idx.tolist():
-                out.setdefault(f, []).append(key)
-        im.owners = out
-    return im.owners

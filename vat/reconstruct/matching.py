@@ -9,7 +9,7 @@ from collections import defaultdict
 import numpy as np
 
 from ..geometry import PinholeCamera, invert_T
-from .features import ImageData, owners
+from .features import ImageData
 
 
 def _skew(t):
@@ -118,14 +118,18 @@ def _cross_track_pairs(images, tracks, pts, survey, opts):
     box; each such view of B is paired with the views of A whose direction to those points
     is closest.  Every track's points are projected into a view at once."""
     from ..geometry import transform_points
-    pts_of = defaultdict(list)
-    for X, obs in pts:
-        ks = set()
-        for i, f in obs:
-            ks.update(owners(images[i]).get(int(f), ()))
-        for k in ks:
-            pts_of[k].append(X)
-    pts_of = {k: np.array(Xs) for k, Xs in pts_of.items() if len(Xs) >= 10}
+    from .occluders import holders, memberships
+    if not pts:
+        return []
+    mem = memberships(images)
+    flat = np.concatenate([obs for _, obs in pts])
+    o, k = holders(flat[:, 0], flat[:, 1], mem)
+    nk = max(len(mem.tracks), 1)
+    pair = np.unique(np.repeat(np.arange(len(pts)), [len(obs) for _, obs in pts])[o] * nk + k)  # by track, then point
+    pair = pair[np.lexsort((pair // nk, pair % nk))]
+    X_pts = np.array([X for X, _ in pts]).reshape(-1, 3)
+    cuts = np.flatnonzero(np.diff(pair % nk)) + 1
+    pts_of = {mem.tracks[int(g[0] % nk)]: X_pts[g // nk] for g in np.split(pair, cuts) if len(g) >= 10}
     if not pts_of:
         return []
     keys = list(pts_of)

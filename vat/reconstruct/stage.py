@@ -21,7 +21,7 @@ from ..survey import Survey, load_survey
 from .bundle import bundle_adjust, resolve_ba_refine
 from .features import ImageData, extract_features, load_descriptors, load_keypoints
 from .matching import _cross_track_pairs, intra_track_pairs, match_pair
-from .occluders import _filter_occluders, _point_tracks
+from .occluders import _filter_occluders, _point_tracks, memberships, observations
 from .rig import build_rig_reconstruction
 from ..workspace import Workspace, read_tracks
 from .triangulate import build_feature_tracks, triangulate
@@ -107,7 +107,6 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     links, per_track = _track_links(point_tracks)
 
     # write
-    _set_colours(rec, images)
     timings["total"] = time.perf_counter() - t_all
     summary = {
         "num_images": len(images), "num_tracks": len(tracks), "num_features": n_feat,
@@ -277,25 +276,26 @@ def _match_and_triangulate(images, tracks, survey, rec, cam_ids, centres, cfg, o
 
 
 def _add_points(rec, images, pts) -> None:
-    """The keypoints (in COLMAP's pixel convention, +0.5) and triangulated points into ``rec``."""
+    """The keypoints (in COLMAP's pixel convention, +0.5) and triangulated points into
+    ``rec``, each point coloured by the mean of its observations' colours (bilinear at the
+    keypoints, taken when the features were found: no image is read again)."""
     import pycolmap
     for im in images:
         rec.image(im.image_id).points2D = pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in im.xy + 0.5])
-    for X, obs in pts:
+    if not pts:
+        return
+    flat = np.concatenate([obs for _, obs in pts])
+    rgb = np.empty((len(flat), 3))
+    for li in np.unique(flat[:, 0]).tolist():
+        rows = flat[:, 0] == li
+        rgb[rows] = images[li].rgb[flat[rows, 1]]
+    n = np.array([len(obs) for _, obs in pts])
+    colours = np.round(np.add.reduceat(rgb, np.r_[0, np.cumsum(n)[:-1]], axis=0) / n[:, None]).astype(np.uint8)
+    for (X, obs), colour in zip(pts, colours):
         t = pycolmap.Track()
-        for i, f in obs:
-            t.add_element(images[i].image_id, int(f))
-        rec.add_point3D(X, t)
-
-
-def _set_colours(rec, images) -> None:
-    """Each point's colour: the mean of its observations' colours (bilinear at the
-    keypoints, taken when the features were found: no image is read again)."""
-    by_id = {im.image_id: im for im in images}
-    for pid, p in rec.points3D.items():
-        cols = [by_id[el.image_id].rgb[el.point2D_idx] for el in p.track.elements]
-        if cols:
-            p.color = np.round(np.mean(cols, axis=0)).astype(np.uint8)
+        for i, f in obs.tolist():
+            t.add_element(images[i].image_id, f)
+        rec.add_point3D(X, t, colour)
 
 
 def _filter_points(rec, images, centres, opts, log=print):
@@ -307,11 +307,12 @@ def _filter_points(rec, images, centres, opts, log=print):
     dropped_err = [pid for pid, p in rec.points3D.items() if p.error > opts["max_error_px"]]
     for pid in dropped_err:
         rec.delete_point3D(pid)
-    point_tracks = _point_tracks(rec, images, img_index)
+    obs, mem = observations(rec, img_index), memberships(images)
+    point_tracks = _point_tracks(obs, mem)
     dropped_occ = 0
     if opts["occluder_filter"]:
-        dropped_occ = _filter_occluders(rec, images, img_index, centres, point_tracks, opts["occluder_rel_tol"])
-        point_tracks = _point_tracks(rec, images, img_index)
+        dropped_occ = _filter_occluders(rec, images, obs, mem, centres, point_tracks, opts["occluder_rel_tol"])
+        point_tracks = _point_tracks(obs, mem, alive=np.isin(obs.pids, list(point_tracks)))
     rec.update_point_3d_errors()
     mre = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
     log(f"reconstruct: {rec.num_points3D()} points after BA ({len(dropped_err)} dropped for error > "

@@ -30,14 +30,9 @@ def build_feature_tracks(images, matches):
     by_label = members[np.argsort(label[members], kind="stable")]
     bounds = np.searchsorted(label[by_label], order)
     sizes = np.bincount(label[members], minlength=label.max() + 1)[order]
-    img_of = np.repeat(np.arange(len(images)), np.diff(offs))
-    out = []
-    for s, k in zip(bounds, sizes):
-        if k < 2:
-            continue
-        g = by_label[s:s + k]
-        out.append(np.stack([img_of[g], g - offs[img_of[g]]], axis=1))
-    return out
+    img_of = np.repeat(np.arange(len(images)), np.diff(offs))[by_label]
+    rows = np.stack([img_of, by_label - offs[img_of]], axis=1)
+    return [rows[s:s + k] for s, k in zip(bounds.tolist(), sizes.tolist()) if k >= 2]
 
 
 OBSERVATIONS_PER_TASK = 20000
