@@ -312,6 +312,9 @@ def _filter_points(rec, images, centres, opts, log=print):
     dropped_occ = 0
     if opts["occluder_filter"]:
         dropped_occ = _filter_occluders(rec, images, obs, mem, centres, point_tracks, opts["occluder_rel_tol"])
+        # What the filter leaves is the points some track kept, each with all the tracks
+        # that hold it (docs/reconstruction.md, step 5): keeping only the kept assignments
+        # moved yard_rows' models 0.096 -> 0.083 m but 0.333 -> 0.443 deg, so not done.
         point_tracks = _point_tracks(obs, mem, alive=np.isin(obs.pids, list(point_tracks)))
     rec.update_point_3d_errors()
     mre = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
