@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from ..config import TrackConfig
@@ -119,6 +118,9 @@ class KalmanBoxTrack:
     """
 
     def __init__(self, box, track_id: int, score: float = 1.0):
+        # imported here, not with the module: filterpy imports scipy.stats (about a
+        # second), which the stage's own process, handing the cameras to the workers, never needs
+        from filterpy.kalman import KalmanFilter
         kf = KalmanFilter(dim_x=7, dim_z=4)
         kf.F = np.array([[1, 0, 0, 0, 1, 0, 0],
                          [0, 1, 0, 0, 0, 1, 0],
