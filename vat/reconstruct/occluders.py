@@ -14,8 +14,9 @@ import numpy as np
 @dataclass
 class Memberships:
     """Every (image, feature, track) of the track boxes: ``code`` = image list index *
-    ``stride`` (one more than the largest feature index in a box) + feature, sorted (a feature in several boxes: in its image's ``members``
-    order), ``track`` the index into ``tracks`` of each."""
+    ``stride`` (one more than the largest feature index in a box) + feature, sorted (a
+    feature in several boxes: in its image's ``members`` order), ``track`` the index into
+    ``tracks`` of each."""
     code: np.ndarray
     track: np.ndarray
     tracks: list
@@ -173,6 +174,8 @@ def _occluder_votes(pt_rows, centres, rel_tol=0.05, iters=200, min_points=8):
     seen = dict(zip(u.tolist(), n.tolist()))
     u, n = np.unique(np.concatenate(hit), return_counts=True)
     return dict(zip(u.tolist(), n.tolist())), seen
+
+
 def _distinct_triples(rng, n: int, k: int) -> np.ndarray:
     """``k`` draws of three distinct indices below ``n`` (each triple uniform over the
     ordered triples), drawn at once: the second index from the ``n - 1`` others, the third
@@ -185,4 +188,3 @@ def _distinct_triples(rng, n: int, k: int) -> np.ndarray:
     c += c >= lo
     c += c >= hi
     return np.stack([a, b, c], axis=1)
-

@@ -285,10 +285,8 @@ def _add_points(rec, images, pts) -> None:
     if not pts:
         return
     flat = np.concatenate([obs for _, obs in pts])
-    rgb = np.empty((len(flat), 3))
-    for li in np.unique(flat[:, 0]).tolist():
-        rows = flat[:, 0] == li
-        rgb[rows] = images[li].rgb[flat[rows, 1]]
+    offs = np.cumsum([0] + [len(im.rgb) for im in images])
+    rgb = np.concatenate([im.rgb for im in images])[offs[flat[:, 0]] + flat[:, 1]].astype(float)
     n = np.array([len(obs) for _, obs in pts])
     colours = np.round(np.add.reduceat(rgb, np.r_[0, np.cumsum(n)[:-1]], axis=0) / n[:, None]).astype(np.uint8)
     for (X, obs), colour in zip(pts, colours):
