@@ -27,8 +27,9 @@ from .rig import build_rig_reconstruction
 from ..workspace import Workspace, read_tracks
 from .triangulate import build_feature_tracks, triangulate
 
-OPTIONS = ("min_view_angle_deg", "box_margin", "max_crop_side", "crop_scale", "max_features", "sift_contrast_threshold", "far_offsets",
-           "cross_views", "cross_min_frac", "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px",
+OPTIONS = ("min_view_angle_deg", "box_margin", "max_crop_side", "crop_scale", "max_features",
+           "sift_contrast_threshold", "far_offsets", "cross_views", "cross_min_frac", "cross_max_angle_deg",
+           "tri_max_error_px", "ba_loss_scale_px",
            "ba_function_tolerance", "max_error_px", "max_depth_m",
            "occluder_filter", "occluder_rel_tol", "ba_min_frame_obs", "ba_min_camera_obs",
            "ba_max_rotation_change_deg", "ba_max_position_change_m", "ref_sensor")
@@ -68,7 +69,8 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     if not 0.0 < float(opts["crop_scale"]) <= 1.0:
         raise VatError("reconstruct.crop_scale", f"must lie in (0, 1], got {opts['crop_scale']}")
     if not 0.0 <= float(opts["min_view_angle_deg"]) < 90.0:
-        raise VatError("reconstruct.min_view_angle_deg", f"must lie in [0, 90) degrees, got {opts['min_view_angle_deg']}")
+        raise VatError("reconstruct.min_view_angle_deg",
+                       f"must lie in [0, 90) degrees, got {opts['min_view_angle_deg']}")
     ws = Path(workspace)
     workers = workers or Workers.here(log)
     timings = {}
