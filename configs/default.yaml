@@ -66,15 +66,6 @@ reconstruct:
   # Standard deviation (m, per axis) of the survey positions as priors when ``ba_refine``
   # frees positions or poses (rig.yaml's ``pose_sigma_m`` replaces it where it is given).
   ba_prior_sigma_m: 0.05
-  # Thin each track's views before SIFT (0: every view): a view is kept when the ray through
-  # its box centre has turned by at least this angle since the last view kept (the parallax
-  # the container gained; a turn in place gains none), and a track's first and last views
-  # are kept. 2.5 (the thesis' 5 degrees of parallax over its consecutive triples,
-  # ``min_tri_angle_deg / (frame_window - 1)``) cut the stage by a fifth to a quarter on the
-  # simulated surveys, the same containers found, the position and heading errors moved by
-  # up to 0.02 m and 0.2 deg (docs/reconstruction.md): a setting for a survey that must go
-  # faster, not the default.
-  min_view_angle_deg: 0.0
   # Track boxes are enlarged by this fraction on each side before SIFT, so features on a
   # container's edges survive a box a few pixels short (as ``identify.box_margin``).
   box_margin: 0.1

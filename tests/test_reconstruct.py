@@ -137,26 +137,6 @@ def test_strict_angle_gives_fewer_points(tiny):
     assert s["num_points3D"] < summary["num_points3D"]
 
 
-def test_thinned_views_reach_the_stage_and_still_place_the_points(tiny):
-    """``min_view_angle_deg``: fewer track boxes get features, the points stay on the
-    containers' surfaces."""
-    ws, summary, _ = tiny
-    import shutil
-    ws2 = ws.parent / "tiny_thinned"
-    if not ws2.exists():
-        shutil.copytree(ws / "survey", ws2 / "survey")
-    logs = []
-    s = reconstruct(ws2, tracks_dir=ws / "truth" / "mot", log=logs.append, min_view_angle_deg=2.5)
-    line = next(m for m in logs if "track views dropped" in m)
-    assert int(line.split("reconstruct: ")[1].split(" of ")[0]) > 0
-    assert s["num_features"] < summary["num_features"]
-    import pycolmap
-    X = np.array([p.xyz for p in pycolmap.Reconstruction(str(ws2 / "sparse")).points3D.values()])
-    truth = json.loads((ws / "truth" / "containers.json").read_text())["containers"]
-    d = np.min([distance_to_box_surface(X, c["corners"]) for c in truth], axis=0)
-    assert len(X) > 0.5 * summary["num_points3D"] and np.median(d) < 0.05 and np.mean(d < 0.25) > 0.8
-
-
 @pytest.mark.skipif(not FOUNTAIN.is_dir(), reason=f"Strecha data not found at {FOUNTAIN}")
 def test_strecha_fountain_reduced(tmp_path):
     import pycolmap
@@ -483,50 +463,6 @@ def test_feature_tracks_are_the_match_graphs_connected_components():
     assert build_feature_tracks(images, {}) == []
 
 
-def test_thinning_keeps_a_view_per_parallax_step_and_drops_turns_in_place():
-    """A track past a point 6 m away, 5 cm a frame, then three frames turning in place: the
-    views kept are at least the angle apart as seen from the point (the box centre's ray),
-    the first and last are kept, and a turn without a step adds no view."""
-    from types import SimpleNamespace
-    from vat.geometry import FisheyeCamera, make_T, rot_y, transform_points
-    from vat.reconstruct.features import ImageData
-    from vat.reconstruct.stage import thin_views
-    cam = FisheyeCamera(640, 480, 300.0, 300.0, 320.0, 240.0)
-    survey = SimpleNamespace(cameras={"c1": SimpleNamespace(camera=cam)})
-    X = np.array([0.0, 0.0, 6.0])
-    poses = [(np.eye(3), np.array([x, 0.0, 0.0])) for x in np.arange(-2.0, 2.0001, 0.05)]
-    poses += [(rot_y(np.radians(a)), np.array([2.0, 0.0, 0.0])) for a in (5.0, 10.0, 15.0)]  # turning, no step
-    images = []
-    for li, (R, C) in enumerate(poses):
-        im = ImageData(li, li, "c1", Path(f"{li}.png"))
-        im.cfw = make_T(R.T, -R.T @ C)
-        (uv,), _ = cam.project(transform_points(im.cfw, X[None]))
-        im.boxes[("c1", 1)] = np.r_[uv - 20, uv + 20]
-        im.boxes[("c1", 2)] = np.r_[uv - 30, uv + 30] if li % 2 == 0 else None
-        if im.boxes[("c1", 2)] is None:
-            del im.boxes[("c1", 2)]
-        images.append(im)
-    n_views = sum(len(im.boxes) for im in images)
-    dropped = thin_views(images, survey, 2.5, log=lambda m: None)
-    assert dropped == n_views - sum(len(im.boxes) for im in images) > 0
-    for key in (("c1", 1), ("c1", 2)):
-        kept = [li for li, im in enumerate(images) if key in im.boxes]
-        every = [li for li in range(len(poses)) if key == ("c1", 1) or li % 2 == 0]
-        assert kept[0] == every[0] and kept[-1] == every[-1]
-        centres = np.array([poses[li][1] for li in kept])
-        d = X - centres
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        angles = np.degrees(np.arccos(np.clip(np.sum(d[1:] * d[:-1], axis=1), -1, 1)))
-        assert np.all(angles[:-1] >= 2.5 - 0.05)  # the box centre's ray: the point's own, within the box's rounding
-        step = np.degrees((0.05 if key == ("c1", 1) else 0.1) / 6.0)  # the most one frame adds
-        assert np.all(angles[:-1] < 2.5 + step + 0.05)  # kept as soon as the angle is reached, not later
-    # the turn in place: of its three frames only the last (the track's end) is kept
-    assert [li for li in range(len(poses) - 4, len(poses)) if ("c1", 1) in images[li].boxes][-1] == len(poses) - 1
-    assert not any(("c1", 1) in images[li].boxes for li in range(len(poses) - 3, len(poses) - 1))
-
-
-@pytest.mark.parametrize("setting", [("crop_scale", 0.0), ("min_view_angle_deg", -1.0), ("min_view_angle_deg", 90.0)])
-def test_a_setting_out_of_range_is_named_before_any_work(tmp_path, setting):
-    key, value = setting
-    with pytest.raises(VatError, match=f"reconstruct.{key}"):
-        reconstruct(tmp_path, **{key: value})
+def test_a_crop_scale_out_of_range_is_named_before_any_work(tmp_path):
+    with pytest.raises(VatError, match="reconstruct.crop_scale"):
+        reconstruct(tmp_path, crop_scale=0.0)

@@ -4,7 +4,6 @@ matching, triangulation, bundle adjustment, filtering), and writing ``sparse/`` 
 from __future__ import annotations
 
 import copy
-import math
 import shutil
 import tempfile
 import time
@@ -27,9 +26,8 @@ from .rig import build_rig_reconstruction
 from ..workspace import Workspace, read_tracks
 from .triangulate import build_feature_tracks, triangulate
 
-OPTIONS = ("min_view_angle_deg", "box_margin", "max_crop_side", "crop_scale", "max_features",
-           "sift_contrast_threshold", "far_offsets", "cross_views", "cross_min_frac", "cross_max_angle_deg",
-           "tri_max_error_px", "ba_loss_scale_px",
+OPTIONS = ("box_margin", "max_crop_side", "crop_scale", "max_features", "sift_contrast_threshold", "far_offsets",
+           "cross_views", "cross_min_frac", "cross_max_angle_deg", "tri_max_error_px", "ba_loss_scale_px",
            "ba_function_tolerance", "max_error_px", "max_depth_m",
            "occluder_filter", "occluder_rel_tol", "ba_min_frame_obs", "ba_min_camera_obs",
            "ba_max_rotation_change_deg", "ba_max_position_change_m", "ref_sensor")
@@ -68,9 +66,6 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
     opts = {k: options.get(k, getattr(cfg, k)) for k in OPTIONS}
     if not 0.0 < float(opts["crop_scale"]) <= 1.0:
         raise VatError("reconstruct.crop_scale", f"must lie in (0, 1], got {opts['crop_scale']}")
-    if not 0.0 <= float(opts["min_view_angle_deg"]) < 90.0:
-        raise VatError("reconstruct.min_view_angle_deg",
-                       f"must lie in [0, 90) degrees, got {opts['min_view_angle_deg']}")
     ws = Path(workspace)
     workers = workers or Workers.here(log)
     timings = {}
@@ -82,8 +77,6 @@ def reconstruct(workspace, cfg: ReconstructConfig | None = None, tracks_dir=None
 
     rec, image_ids, cam_ids = build_rig_reconstruction(survey, opts["ref_sensor"])
     images = _images_with_boxes(survey, mot, image_ids, log)
-    if opts["min_view_angle_deg"] > 0:
-        thin_views(images, survey, float(opts["min_view_angle_deg"]), log)
     n_boxes = sum(len(im.boxes) for im in images)
     log(f"reconstruct: {len(survey.frames)} frames, {len(images)} images, {n_boxes} track boxes "
         f"from {tdir}")
@@ -169,41 +162,6 @@ def _images_with_boxes(survey: Survey, mot: dict, image_ids: dict, log=print) ->
     if skipped:
         log(f"reconstruct: {skipped} track boxes name frames or images the survey lacks; ignored")
     return images
-
-
-def thin_views(images, survey: Survey, min_angle_deg: float, log=print) -> int:
-    """Drops the track boxes of views that add little parallax: along each track (frame
-    order) a view is kept when the world ray through its box centre is at least
-    ``min_angle_deg`` from the last kept view's, and the first and last views are kept.
-    Returns the number of boxes dropped."""
-    by_track = defaultdict(list)
-    for li, im in enumerate(images):
-        for key in im.boxes:
-            by_track[key].append(li)
-    cos_min = math.cos(math.radians(min_angle_deg))
-    dropped = 0
-    for key, lis in by_track.items():
-        lis.sort(key=lambda li: images[li].frame_index)
-        if len(lis) < 3:
-            continue
-        cam = survey.cameras[key[0]].camera
-        centres = np.array([[(images[li].boxes[key][0] + images[li].boxes[key][2]) / 2,
-                             (images[li].boxes[key][1] + images[li].boxes[key][3]) / 2] for li in lis])
-        rays = cam.unproject(centres)
-        world = np.einsum("nji,nj->ni", np.array([images[li].cfw[:3, :3] for li in lis]), rays)  # R^T r
-        last = world[0]
-        for k in range(1, len(lis) - 1):
-            if not np.all(np.isfinite(world[k])):  # beyond the lens model: keep, measure nothing
-                continue
-            if np.all(np.isfinite(last)) and float(world[k] @ last) > cos_min:
-                del images[lis[k]].boxes[key]
-                dropped += 1
-            else:
-                last = world[k]
-    total = sum(len(v) for v in by_track.values())
-    log(f"reconstruct: {dropped} of {total} track views dropped as adding under {min_angle_deg:g} deg of "
-        f"parallax to the last view kept")
-    return dropped
 
 
 def _track_views(images) -> dict:
