@@ -158,3 +158,27 @@ def test_polygon_area():
     from vat.geometry import footprint, polygon_area
     assert polygon_area(footprint([3, -2], 6.058, 2.438, 0.7)) == pytest.approx(6.058 * 2.438)
     assert polygon_area([[0, 0], [2, 0], [0, 2]]) == pytest.approx(2.0)
+
+
+def test_fisheye_projection_is_the_model_point_by_point_on_and_off_the_axis():
+    """``FisheyeCamera.project`` computes each branch only where it is used; every point,
+    on the optical axis, at the centre of projection, behind the camera or not finite,
+    gets what the equidistant model gives it alone."""
+    import math
+    from vat.geometry import FisheyeCamera
+    cam = FisheyeCamera(1920, 1080, 730.0, 731.0, 990.0, 550.0, -0.04, -0.017, 0.011, -0.002)
+    rng = np.random.default_rng(5)
+    P = np.concatenate([rng.normal(size=(500, 3)) * [3, 2, 4] + [0, 0, 2],
+                        [[0, 0, 2.0], [0, 0, -2.0], [0, 0, 1e-13], [1e-13, 0, 0], [0, 0, 0], [8e-13, 0, 8e-13],
+                         [0.5, -0.2, -1.0], [np.nan, 0, 1], [0, 0, np.nan], [0, np.inf, 1]]])
+    with np.errstate(invalid="ignore", over="ignore"):
+        uv, valid = cam.project(P)
+    for (x, y, z), (u, v), ok in zip(P, uv, valid):
+        r = math.hypot(x, y)
+        th = math.nan if math.isnan(r) or math.isnan(z) else math.atan2(r, z)
+        s = (cam.distort_theta(th) / r) if r > 1e-12 else 1.0 / max(z, 1e-12) if not math.isnan(z) else math.nan
+        assert ok == (math.hypot(r, z) > 1e-12 and th < cam.max_theta())
+        if ok:  # math's atan2 and hypot may differ from numpy's in the last bit
+            with np.errstate(invalid="ignore"):
+                want = (cam.fx * x * s + cam.cx, cam.fy * y * s + cam.cy)
+            assert np.allclose((u, v), want, rtol=1e-12, atol=1e-9, equal_nan=True)

@@ -204,13 +204,30 @@ class FisheyeCamera:
         or beyond the model's invertible field of view.  Unlike ``cv2.fisheye.projectPoints``
         this also handles points with z <= 0 (theta over 90 degrees) correctly."""
         P = np.asarray(points_cam, dtype=float).reshape(-1, 3)
-        rxy = np.hypot(P[:, 0], P[:, 1])
-        theta = np.arctan2(rxy, P[:, 2])
+        x, y, z = P[:, 0], P[:, 1], P[:, 2]
+        rxy = np.hypot(x, y)
+        theta = np.arctan2(rxy, z)
         theta_d = self.distort_theta(theta)
+        # the same operations as theta_d / rxy off the axis and 1 / max(z, 1e-12) on it,
+        # each computed only where it is used (the model stage projects millions of points)
+        near = rxy > 1e-12
+        scale = np.maximum(z, 1e-12)
         with np.errstate(invalid="ignore", divide="ignore"):
-            scale = np.where(rxy > 1e-12, theta_d / rxy, 1.0 / np.maximum(P[:, 2], 1e-12))
-        uv = np.stack([self.fx * P[:, 0] * scale + self.cx, self.fy * P[:, 1] * scale + self.cy], axis=1)
-        valid = (np.hypot(rxy, P[:, 2]) > 1e-12) & (theta < self.max_theta())
+            np.divide(1.0, scale, out=scale)
+            np.divide(theta_d, rxy, out=scale, where=near)
+        uv = np.empty((len(P), 2))
+        for col, a, f, c in ((0, x, self.fx, self.cx), (1, y, self.fy, self.cy)):
+            out = uv[:, col]
+            np.multiply(a, f, out=out)
+            out *= scale
+            out += c
+        # a point away from the centre of projection: |(x, y, z)| > 1e-12, which holds
+        # wherever rxy or |z| does; the hypotenuse is needed only where neither does
+        valid = near | (np.abs(z) > 1e-12)
+        if not valid.all():
+            rest = ~valid
+            valid[rest] = np.hypot(rxy[rest], z[rest]) > 1e-12
+        valid &= theta < self.max_theta()
         return uv, valid
 
     def unproject(self, uv) -> np.ndarray:
