@@ -22,6 +22,15 @@ detect:
   # Run the detector on the raw ``fisheye`` image (measured better, docs/detection.md) or
   # the ``undistorted`` one (the thesis' way).
   image: fisheye
+  # Extra passes over each image cut into an n x n grid of tiles overlapping by a quarter of
+  # a tile, one pass per n listed (``[2, 3]``: 4 then 9 tiles), each tile letterboxed to the
+  # model's input as a whole image is: a container a few pixels tall in the whole image (a
+  # photo of a terminal's stacks or a ship's deck) reaches the model n times larger. A box a
+  # tile's inner edge cuts is dropped (the whole image or the neighbouring tile holds it
+  # whole), and every pass's boxes go through one NMS. Empty (the default): the whole image
+  # only; each tile costs one more model run, and the ring cameras' containers fill much of
+  # their views (docs/detection.md measures both).
+  tiles: []
 track:
   # ``sort`` (the paper's constant-velocity SORT) or ``ego`` (uses the known robot motion).
   tracker: ego

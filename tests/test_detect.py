@@ -281,3 +281,62 @@ def test_coco_scores_perfect_and_empty():
     perfect = coco_scores(truth, [{"image_id": 1, "bbox": [10, 10, 40, 30], "score": 0.9, "category_id": 1}])
     assert perfect["AP"] == pytest.approx(1.0) and perfect["AP50"] == pytest.approx(1.0)
     assert coco_scores(truth, [])["AP"] == 0.0
+
+
+# ------------------------------------------------------------------ tiles (detect.tiles)
+
+
+def test_tile_windows_cover_the_image_and_overlap_by_a_quarter_of_a_tile():
+    from vat.detect.detector import TILE_OVERLAP, tile_windows
+    for w, h, grids in ((1000, 600, [2]), (500, 375, [2, 3]), (1920, 1080, [3])):
+        tiles = tile_windows(w, h, grids)
+        assert len(tiles) == sum(n * n for n in grids)
+        start = 0
+        for n in grids:
+            grid = tiles[start:start + n * n]
+            start += n * n
+            cover = np.zeros((h, w), bool)
+            for x0, y0, x1, y1 in grid:
+                assert 0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h
+                cover[y0:y1, x0:x1] = True
+            assert cover.all()
+            (ax0, _, ax1, _), (bx0, _, _, _) = grid[0], grid[1]  # neighbours along a row
+            assert (ax1 - bx0) / (ax1 - ax0) == pytest.approx(TILE_OVERLAP, abs=0.01)
+
+
+def test_tiles_add_each_tiles_boxes_less_those_an_inner_edge_cuts(tmp_path):
+    """A model that sees the same two things in whatever it is given (a box at its input's
+    centre, one at its left edge): with ``tiles: [2]`` the whole image's two boxes come back
+    as without tiles, each tile adds its centre box, and a tile's left-edge box is kept only
+    where that edge is the image's own."""
+    from vat.detect.detector import tile_windows
+    out = np.array([[160, 160, 64, 32, 0.9], [20, 160, 40, 40, 0.8]] + [[0, 0, 1, 1, 0]] * 8, np.float32).T[None]
+    model = _const_model(tmp_path / "fixed.onnx", out, input_shape=(1, 3, 320, 320))
+    img = np.full((640, 640, 3), 90, np.uint8)  # the whole image at scale 0.5, no grey bands
+    whole_boxes, whole_scores = Detector(DetectConfig(model=str(model)))(img)
+    assert np.allclose(whole_boxes, [[256, 288, 384, 352], [0, 280, 80, 360]], atol=0.01)
+    boxes, scores = Detector(DetectConfig(model=str(model), tiles=[2]))(img)
+    want = [[256, 288, 384, 352], [0, 280, 80, 360]]
+    for x0, y0, x1, y1 in tile_windows(640, 640, [2]):
+        r = 320 / max(x1 - x0, y1 - y0)  # each tile letterboxed as a whole image is
+        left, top = round((320 - (x1 - x0) * r) / 2 - 0.1), round((320 - (y1 - y0) * r) / 2 - 0.1)
+        want.append([x0 + (128 - left) / r, y0 + (144 - top) / r, x0 + (192 - left) / r, y0 + (176 - top) / r])
+        if x0 == 0:
+            want.append([x0, y0 + (140 - top) / r, x0 + (40 - left) / r, y0 + (180 - top) / r])
+    assert len(boxes) == len(want) == 8
+    for b in want:
+        assert np.abs(boxes - np.array(b, np.float32)).max(axis=1).min() < 1.0, b
+    assert sorted(scores.tolist(), reverse=True) == scores.tolist()
+
+
+@pytest.mark.parametrize("tiles", [[1], [9], [2.5], [True], "2", 3])
+def test_bad_tiles_are_named_before_the_model_loads(tiles, tmp_path):
+    with pytest.raises(VatError, match="detect.tiles"):
+        Detector(DetectConfig(model=str(tmp_path / "missing.onnx"), tiles=tiles))
+
+
+def test_tiles_from_the_command_line_are_a_list():
+    from vat.config import load_config
+    assert load_config(None, ["detect.tiles=[2, 3]"]).detect.tiles == [2, 3]
+    with pytest.raises(VatError, match="detect.tiles"):
+        load_config(None, ["detect.tiles=2"])

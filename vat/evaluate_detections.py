@@ -280,6 +280,8 @@ def main(argv=None) -> int:
     ap.add_argument("--photos", help="labelled photo folder: score the held-out photos (runs the detector)")
     ap.add_argument("--all-photos", action="store_true", help="score every photo, not only the held-out ones")
     ap.add_argument("--model", default="", help="ONNX model for --photos (default: the shipped one)")
+    ap.add_argument("--tiles", type=int, nargs="+", default=[], metavar="N",
+                    help="with --photos: also run the detector on N x N tiles of each photo (detect.tiles)")
     ap.add_argument("--json", help="also write the scores here")
     a = ap.parse_args(argv)
     rows, everything = [], {}
@@ -292,7 +294,7 @@ def main(argv=None) -> int:
         if a.photos:
             names = None if a.all_photos else held_out_photos(a.photos)
             # pooled, then apart: the photos holding few containers, and the crowded ones
-            for key, res in evaluate_photos_by_crowding(a.photos, DetectConfig(model=a.model), names).items():
+            for key, res in evaluate_photos_by_crowding(a.photos, DetectConfig(model=a.model, tiles=a.tiles), names).items():
                 everything[key] = res
                 rows.append(("photos", key[len("photos"):] or ("held-out" if names else "all"), res["overall"]))
     except VatError as e:

@@ -30,7 +30,7 @@ def cmd_compare(a):
         tag = Path(model).stem
         short = tag.replace("container_detector", "cd")[:8]
         scores[tag] = {}
-        cfg = DetectConfig(model=str(Path(model).resolve()))
+        cfg = DetectConfig(model=str(Path(model).resolve()), tiles=a.tiles)
         for src in a.workspaces:
             src = Path(src).resolve()
             ws = out / tag / src.name
@@ -69,4 +69,6 @@ def add_args(c):
     c.add_argument("--model", action="append", required=True, help="ONNX model (repeatable)")
     c.add_argument("--out", default="/tmp/vat_det_compare")
     c.add_argument("--photos", default=str(td.PHOTOS), help="labelled photos ('' to skip)")
+    c.add_argument("--tiles", type=int, nargs="+", default=[], metavar="N",
+                   help="also run each model on N x N tiles of every image (detect.tiles)")
     c.add_argument("--redetect", action="store_true", help="run the detector again where detections exist")

@@ -4,7 +4,9 @@ Pre- and post-processing (the YOLOv8 convention, so exported YOLO models run unc
 the image is letterboxed to the model's square input (``DetectConfig.input_size``, 640, for
 models whose input size is not fixed), grey 114 padding, RGB scaled to 0..1, NCHW float32;
 detections below ``score_threshold`` (0.30) are dropped, the rest go through non-maximum
-suppression at ``nms_iou`` (0.5), and the boxes are scaled back to the image.
+suppression at ``nms_iou`` (0.5), and the boxes are scaled back to the image.  With
+``DetectConfig.tiles`` the model also runs on overlapping tiles of the image (small
+containers in a photo of stacks), all passes' boxes suppressed together.
 
 Models
 ------
@@ -43,6 +45,9 @@ SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "models" / "container_d
 PAD_VALUE = 114
 MAX_CANDIDATES = 3000  # boxes above the score threshold that go into NMS, best first
 MAX_DETECTIONS = 300  # per image, after NMS (YOLO's max_det)
+TILE_OVERLAP = 0.25  # share of a tile that its neighbour also covers (DetectConfig.tiles)
+TILE_EDGE_PX = 1.0  # a tile's box this close to an inner edge is cut by it
+MAX_TILE_GRID = 8  # beyond 8 x 8 a 1920 px image's tiles are under 310 px, smaller than the models' inputs
 
 
 def model_path(cfg: DetectConfig) -> Path:
@@ -61,6 +66,11 @@ class Detector:
             raise VatError("detect.score_threshold", f"must lie in [0, 1], got {cfg.score_threshold}")
         if not 0.0 < cfg.nms_iou <= 1.0:
             raise VatError("detect.nms_iou", f"must lie in (0, 1], got {cfg.nms_iou}")
+        tiles = cfg.tiles
+        if not isinstance(tiles, (list, tuple)) or not all(
+                isinstance(n, int) and not isinstance(n, bool) and 2 <= n <= MAX_TILE_GRID for n in tiles):
+            raise VatError("detect.tiles", f"must be a list of grid sizes from 2 to {MAX_TILE_GRID} "
+                                           f"(e.g. [2, 3]; [] for the whole image only), got {tiles!r}")
         path = self.path = model_path(cfg)
         if not path.is_file():
             raise VatError(path, "detector model not found (detect.model: an ONNX file; empty = the shipped model)")
@@ -151,10 +161,9 @@ class Detector:
         pixels, container scores), by the decoder of the model's layout."""
         return self._decode(out if isinstance(out, (list, tuple)) else [out], self)
 
-    def __call__(self, img: np.ndarray, where="image") -> tuple[np.ndarray, np.ndarray]:
-        """Detect containers in a BGR image: (boxes (N, 4) x0 y0 x1 y1 in image pixels, scores (N,)),
-        best first."""
-        img = as_bgr(img, where)
+    def _candidates(self, img: np.ndarray):
+        """One model run over a BGR image: (boxes xyxy in input pixels, scores, scale, (left,
+        top)), at most ``MAX_CANDIDATES`` boxes, best first."""
         blob, r, (left, top) = self.letterbox(img)
         try:
             out = self.session.run(None, {self.input_name: blob})
@@ -165,14 +174,66 @@ class Detector:
         if len(scores) > MAX_CANDIDATES:  # as YOLO's max_nms: only the best candidates go into NMS
             best = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
             boxes, scores = boxes[best], scores[best]
-        keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
-        boxes, scores = boxes[keep], scores[keep]
-        boxes = (boxes - np.array([left, top, left, top], np.float32)) / r
+        return boxes, scores, r, (left, top)
+
+    def _tiled_candidates(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every pass's candidates (``DetectConfig.tiles``) in image pixels: the whole image's,
+        then each tile's, less the boxes a tile's inner edge cuts."""
+        h, w = img.shape[:2]
+        boxes, scores, r, (left, top) = self._candidates(img)
+        parts = [((boxes - np.array([left, top, left, top], np.float32)) / r, scores)]
+        for x0, y0, x1, y1 in tile_windows(w, h, self.cfg.tiles):
+            b, s, r, (left, top) = self._candidates(img[y0:y1, x0:x1])
+            b = (b - np.array([left, top, left, top], np.float32)) / r
+            b[:, [0, 2]] = b[:, [0, 2]].clip(0, x1 - x0)
+            b[:, [1, 3]] = b[:, [1, 3]].clip(0, y1 - y0)
+            cut = np.zeros(len(s), bool)
+            if x0 > 0:
+                cut |= b[:, 0] <= TILE_EDGE_PX
+            if y0 > 0:
+                cut |= b[:, 1] <= TILE_EDGE_PX
+            if x1 < w:
+                cut |= b[:, 2] >= x1 - x0 - TILE_EDGE_PX
+            if y1 < h:
+                cut |= b[:, 3] >= y1 - y0 - TILE_EDGE_PX
+            parts.append((b[~cut] + np.array([x0, y0, x0, y0], np.float32), s[~cut]))
+        return np.concatenate([b for b, _ in parts]), np.concatenate([s for _, s in parts])
+
+    def __call__(self, img: np.ndarray, where="image") -> tuple[np.ndarray, np.ndarray]:
+        """Detect containers in a BGR image: (boxes (N, 4) x0 y0 x1 y1 in image pixels, scores (N,)),
+        best first."""
+        img = as_bgr(img, where)
+        if self.cfg.tiles:
+            boxes, scores = self._tiled_candidates(img)
+            keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
+            boxes, scores = boxes[keep], scores[keep]
+        else:  # boxes suppressed in the model's input pixels, then scaled to the image
+            boxes, scores, r, (left, top) = self._candidates(img)
+            keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
+            boxes, scores = boxes[keep], scores[keep]
+            boxes = (boxes - np.array([left, top, left, top], np.float32)) / r
         h, w = img.shape[:2]
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
         ok = (boxes[:, 2] - boxes[:, 0] >= 1) & (boxes[:, 3] - boxes[:, 1] >= 1)
         return boxes[ok], scores[ok]
+
+
+def tile_windows(width: int, height: int, grids) -> list[tuple[int, int, int, int]]:
+    """The tiles (x0, y0, x1, y1) of ``DetectConfig.tiles``: for each n in ``grids`` an n x n
+    grid over the image whose neighbouring tiles overlap by ``TILE_OVERLAP`` of a tile, so a
+    container under a quarter of a tile across that one tile's edge cuts lies whole in the
+    next; the grids in the order given, rows then columns."""
+    out = []
+    for n in grids:
+        tw, th = width / (n - (n - 1) * TILE_OVERLAP), height / (n - (n - 1) * TILE_OVERLAP)
+        for i in range(n):
+            for j in range(n):
+                x0, y0 = int(round(j * tw * (1 - TILE_OVERLAP))), int(round(i * th * (1 - TILE_OVERLAP)))
+                x1 = width if j == n - 1 else min(width, int(round(x0 + tw)))
+                y1 = height if i == n - 1 else min(height, int(round(y0 + th)))
+                out.append((x0, y0, x1, y1))
+    return out
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou: float) -> np.ndarray:
