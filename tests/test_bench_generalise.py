@@ -12,6 +12,7 @@ def test_seen_containers_need_boxes_in_three_images(tmp_path):
     ann = [{"image_id": i, "container": "C01"} for i in range(3)] + [{"image_id": i, "container": "C02"} for i in range(2)]
     (tmp_path / "truth" / "boxes.json").write_text(json.dumps({"annotations": ann}))
     assert bg.seen_containers(tmp_path) == {"C01"}
+    assert bg.seen_containers(tmp_path, 1) == {"C01", "C02"}  # shown in any image
 
 
 def test_a_row_counts_what_was_localized_among_the_seen():
@@ -21,8 +22,10 @@ def test_a_row_counts_what_was_localized_among_the_seen():
                              {"id": "C02", "localized": True, "position_error_m": 0.3, "heading_error_deg": 2.0},
                              {"id": "C03", "localized": False, "position_error_m": None, "heading_error_deg": None}]}
     doc = {"image_scale": 0.5, "weather": "sunny", "containers": [{}, {}, {}]}
-    row = bg.yard_row(1000, doc, metrics, 12.0, seen={"C01", "C03"})
-    assert (row["seen"], row["localized_seen"], row["image"]) == (2, 1, "960x540")
+    row = bg.yard_row(1000, doc, metrics, 12.0, seen={"C01", "C03"}, shown={"C01", "C02", "C03"})
+    assert (row["seen"], row["shown"], row["localized_seen"], row["image"]) == (2, 3, 1, "960x540")
     assert row["mean_position_error_m"] == 0.2
     tot = bg.print_table([row], [])
-    assert tot["LA_seen"] == 0.5 and tot["LA"] == 2 / 3
+    assert tot["LA_seen"] == 0.5 and tot["LA"] == 2 / 3 and tot["shown_share"] == 1.0
+    row = bg.yard_row(1000, doc, metrics, 12.0, seen={"C01"}, shown={"C01", "C02"})
+    assert bg.print_table([row], [])["shown_share"] == 2 / 3

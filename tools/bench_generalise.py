@@ -7,7 +7,7 @@ Simulates N randomised yards (``vat simulate --random SEED``, seeds S, S+1, ...,
 :mod:`vat.simulate.random_yard` says what is drawn), runs ``vat run`` and ``vat evaluate``
 on each (fresh workspaces under ``--workdir``, each in a child process), and prints per
 yard and in total: LA (of all containers, and of those the cameras showed in three images or
-more: the truth's boxes), IDA, ISO codes read, DM, count error, false containers, mean
+more: the truth's boxes; and how many containers any image shows at all), IDA, ISO codes read, DM, count error, false containers, mean
 position and heading error, and size-class accuracy (localized containers whose model has
 the true size class).  The rows and totals are also written to ``DIR/bench_generalise.json``.
 
@@ -81,19 +81,25 @@ def run_vat(args: list[str], log_path: Path) -> int:
 SEEN_MIN_IMAGES = 3
 
 
-def seen_containers(ws: Path) -> set:
-    """The containers of ``ws``'s truth that the cameras showed in ``SEEN_MIN_IMAGES``
-    images or more (``truth/boxes.json``)."""
+def seen_containers(ws: Path, min_images: int = SEEN_MIN_IMAGES) -> set:
+    """The containers of ``ws``'s truth that the cameras showed in ``min_images`` images or
+    more (``truth/boxes.json``).  With ``min_images=1``, every container that any image
+    shows by the truth's rule (20 % of it visible or more): all a pipeline can be expected to
+    localize (a container seen only in smaller slivers may still be found)."""
     from collections import Counter
     boxes = json.loads((ws / "truth" / "boxes.json").read_text())
     n = Counter(a["container"] for a in boxes.get("annotations", []))
-    return {c for c, k in n.items() if k >= SEEN_MIN_IMAGES}
+    return {c for c, k in n.items() if k >= min_images}
 
 
-def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | None = None) -> dict:
+def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | None = None,
+             shown: set | None = None) -> dict:
+    """A yard's row; ``seen``: the containers shown in ``SEEN_MIN_IMAGES`` images or more,
+    ``shown``: in one or more (default: every container, for both)."""
     w, h = int(round(1920 * doc["image_scale"])), int(round(1080 * doc["image_scale"]))
     per = metrics.get("per_asset") or []
     seen = {r["id"] for r in per} if seen is None else seen
+    shown = {r["id"] for r in per} if shown is None else shown
     pos = [r["position_error_m"] for r in per if r.get("position_error_m") is not None]
     head = [r["heading_error_deg"] for r in per if r.get("heading_error_deg") is not None]
     size_right = metrics.get("size_class_right", 0)  # evaluate's count: a length or height left unknown is not right
@@ -101,6 +107,7 @@ def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | No
     return {
         "seed": seed, "image": f"{w}x{h}", "weather": doc["weather"], "assets": metrics["assets"],
         "localized": metrics["localized"], "seen": sum(1 for r in per if r["id"] in seen),
+        "shown": sum(1 for r in per if r["id"] in shown),
         "localized_seen": sum(1 for r in per if r["id"] in seen and r.get("localized")),
         "tagged": metrics["tagged"], "identified": metrics["identified"],
         "coded": metrics["coded"], "codes_read": metrics["codes_read"], "DM": metrics["DM"],
@@ -118,19 +125,20 @@ def _f(v, fmt):
 
 
 def print_table(rows: list[dict], failed: list[dict]) -> dict:
-    head = (f"{'seed':>5} {'image':>9} {'weather':>8} {'LA':>6} {'LA seen':>7} {'IDA':>5} {'codes':>6} {'DM':>3} {'count':>6} "
+    head = (f"{'seed':>5} {'image':>9} {'weather':>8} {'LA':>6} {'LA seen':>7} {'shown':>5} {'IDA':>5} {'codes':>6} {'DM':>3} {'count':>6} "
             f"{'false':>5} {'pos m':>6} {'head deg':>8} {'size':>6} {'painted':>7} {'s':>6}  layout")
     print(head)
     for r in rows:
         print(f"{r['seed']:>5} {r['image']:>9} {r['weather']:>8} {r['localized']:>3}/{r['assets']:<2} "
-              f"{r['localized_seen']:>4}/{r['seen']:<2} "
+              f"{r['localized_seen']:>4}/{r['seen']:<2} {r['shown']:>5} "
               f"{r['identified']:>2}/{r['tagged']:<2} {r['codes_read']:>3}/{r['coded']:<2} {r['DM']:>3} "
               f"{r['count_error']:>+6d} {r['false_containers']:>5} {_f(r['mean_position_error_m'], '6.3f')} "
               f"{_f(r['mean_heading_error_deg'], '8.2f')} {r['size_class_right']:>3}/{r['localized']:<2} "
               f"{r['size_painted']:>3}/{r['assets']:<3} {r['seconds']:>6.0f}  {r['layout']}")
     for f in failed:
         print(f"{f['seed']:>5} FAILED at {f['stage']} (see {f['log']})")
-    tot = {k: sum(r[k] for r in rows) for k in ("assets", "localized", "seen", "localized_seen", "tagged", "identified",
+    tot = {k: sum(r[k] for r in rows) for k in ("assets", "localized", "seen", "shown", "localized_seen", "tagged",
+                                                "identified",
                                                 "coded", "codes_read", "DM", "count_error", "false_containers",
                                                 "size_class_right")}
     pos = [e for r in rows for e in r["position_errors_m"]]
@@ -140,6 +148,7 @@ def print_table(rows: list[dict], failed: list[dict]) -> dict:
         "abs_count_error": sum(abs(r["count_error"]) for r in rows),
         "LA": tot["localized"] / tot["assets"] if tot["assets"] else None,
         "LA_seen": tot["localized_seen"] / tot["seen"] if tot["seen"] else None,
+        "shown_share": tot["shown"] / tot["assets"] if tot["assets"] else None,
         "IDA": tot["identified"] / tot["tagged"] if tot["tagged"] else None,
         "size_class_accuracy": tot["size_class_right"] / tot["localized"] if tot["localized"] else None,
         "mean_position_error_m": sum(pos) / len(pos) if pos else None,
@@ -147,7 +156,8 @@ def print_table(rows: list[dict], failed: list[dict]) -> dict:
         "mean_heading_error_deg": sum(hd) / len(hd) if hd else None})
     print(f"total: {tot['yards']} yards ({tot['failed']} failed), {tot['assets']} containers: "
           f"LA {tot['localized']}/{tot['assets']} ({_f(tot['LA'], '.1%')}; of the {tot['seen']} seen in "
-          f"{SEEN_MIN_IMAGES} images or more {tot['localized_seen']}, {_f(tot['LA_seen'], '.1%')}), "
+          f"{SEEN_MIN_IMAGES} images or more {tot['localized_seen']}, {_f(tot['LA_seen'], '.1%')}; "
+          f"{tot['shown']} ({_f(tot['shown_share'], '.1%')}) shown in any image, 20 % visible or more), "
           f"IDA {tot['identified']}/{tot['tagged']} ({_f(tot['IDA'], '.1%')}), "
           f"codes {tot['codes_read']}/{tot['coded']}, DM {tot['DM']} (in {tot['yards_with_DM']} yards), "
           f"count error {tot['count_error']:+d} (|sum| per yard {tot['abs_count_error']}), "
@@ -203,7 +213,7 @@ def main():
             print(f"yard {seed}: vat {stage} failed (exit {rc}); see {log}", flush=True)
             continue
         metrics = json.loads((ws / "report" / "metrics.json").read_text())
-        rows.append(yard_row(seed, doc, metrics, time.time() - t0, seen_containers(ws)))
+        rows.append(yard_row(seed, doc, metrics, time.time() - t0, seen_containers(ws), seen_containers(ws, 1)))
         print(f"yard {seed}: {len(doc['containers'])} containers, {rows[-1]['image']}, simulated in {t_sim:.0f} s, "
               f"run and evaluated in {time.time() - t0 - t_sim:.0f} s", flush=True)
     print()
