@@ -302,6 +302,7 @@ def test_tile_windows_cover_the_image_and_overlap_by_a_quarter_of_a_tile():
             assert cover.all()
             (ax0, _, ax1, _), (bx0, _, _, _) = grid[0], grid[1]  # neighbours along a row
             assert (ax1 - bx0) / (ax1 - ax0) == pytest.approx(TILE_OVERLAP, abs=0.01)
+    assert tile_windows(3, 3, [8]) == []  # no tile under 2 px
 
 
 def test_tiles_add_each_tiles_boxes_less_those_an_inner_edge_cuts(tmp_path):

@@ -232,7 +232,8 @@ def tile_windows(width: int, height: int, grids) -> list[tuple[int, int, int, in
                 x0, y0 = int(round(j * tw * (1 - TILE_OVERLAP))), int(round(i * th * (1 - TILE_OVERLAP)))
                 x1 = width if j == n - 1 else min(width, int(round(x0 + tw)))
                 y1 = height if i == n - 1 else min(height, int(round(y0 + th)))
-                out.append((x0, y0, x1, y1))
+                if x1 - x0 >= 2 and y1 - y0 >= 2:  # an image a few pixels wide has no tiles to speak of
+                    out.append((x0, y0, x1, y1))
     return out
 
 
