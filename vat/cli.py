@@ -271,7 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("detect", parents=[common, par], help="stage 2: containers detected by the ONNX model",
                        description="Detect containers in a workspace's images (detections/cN.json, COCO results) "
-                                   "or in a folder of plain images (--images DIR --out results.json).")
+                                   "or in a folder of plain images (--images DIR --out results.json); for "
+                                   "photos of crowded yards, --set 'detect.tiles=[2, 3]' also runs the model on "
+                                   "overlapping tiles of each image.")
     s.add_argument("workspace", nargs="?")
     s.add_argument("--images", metavar="DIR")
     s.add_argument("--out", metavar="JSON")
