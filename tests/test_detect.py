@@ -243,18 +243,25 @@ def test_fixed_wide_input_fills_with_a_ring_frame(tmp_path):
     assert np.allclose(boxes[0], (np.array([258, 145, 318, 175]) - [3, 0, 3, 0]) * 1080 / 320, atol=0.01)
 
 
+def _dense_rows(n: int) -> np.ndarray:
+    """n one-class YOLO rows (cx, cy, w, h, score): a grid of 40 px boxes in a 640 x 640
+    letterbox, far apart, scores falling from 0.99 to 0.5, and a strongest box (score 1.0)
+    at the centre first."""
+    rows = np.zeros((n, 5), np.float32)
+    rows[:, 0] = 20 + 40 * (np.arange(n) % 100)
+    rows[:, 1] = 20 + 40 * (np.arange(n) // 100) % 640
+    rows[:, 2:4] = 20
+    rows[:, 4] = np.linspace(0.99, 0.5, n)
+    rows[0] = [320, 320, 100, 50, 1.0]
+    return rows
+
+
 def test_more_candidates_than_go_into_nms_keep_the_letterbox_offset(tmp_path):
     """A model with more boxes above the threshold than ``MAX_CANDIDATES`` (a dense every-cell
     export, a YOLO export on a busy photo): the best go into NMS and the boxes come back to
     the image through the letterbox as any other's."""
     from vat.detect import MAX_CANDIDATES
-    n = MAX_CANDIDATES + 500
-    rows = np.zeros((n, 5), np.float32)
-    rows[:, 0] = 20 + 40 * (np.arange(n) % 100)  # a grid of 40 px boxes in a 640 x 640 letterbox, far apart
-    rows[:, 1] = 20 + 40 * (np.arange(n) // 100) % 640
-    rows[:, 2:4] = 20
-    rows[:, 4] = np.linspace(0.99, 0.5, n)
-    rows[0] = [320, 320, 100, 50, 1.0]
+    rows = _dense_rows(MAX_CANDIDATES + 500)
     model = _const_model(tmp_path / "dense.onnx", rows.T[None])
     boxes, scores = Detector(DetectConfig(model=str(model)))(np.full((720, 1280, 3), 90, np.uint8))
     assert scores[0] == pytest.approx(1.0) and np.allclose(boxes[0], [540, 310, 740, 410], atol=0.01)
@@ -341,3 +348,26 @@ def test_tiles_from_the_command_line_are_a_list():
     assert load_config(None, ["detect.tiles=[2, 3]"]).detect.tiles == [2, 3]
     with pytest.raises(VatError, match="detect.tiles"):
         load_config(None, ["detect.tiles=2"])
+
+
+def test_tiles_send_only_the_best_candidates_of_all_passes_into_nms(tmp_path, monkeypatch):
+    """Five passes of a dense model, each with more candidates than ``MAX_CANDIDATES``: the
+    best ``MAX_CANDIDATES`` of them all go into one NMS, and the strongest boxes come back
+    first, the whole image's among them where its pass put it."""
+    import vat.detect.detector as detector
+    from vat.detect import MAX_CANDIDATES
+    from vat.detect.detector import MAX_DETECTIONS
+    sizes = []
+
+    def counting_nms(boxes, scores, iou):
+        sizes.append(len(scores))
+        return nms(boxes, scores, iou)
+    monkeypatch.setattr(detector, "nms", counting_nms)
+    rows = _dense_rows(MAX_CANDIDATES + 500)
+    model = _const_model(tmp_path / "dense.onnx", rows.T[None], input_shape=(1, 3, 640, 640))
+    boxes, scores = Detector(DetectConfig(model=str(model), tiles=[2]))(np.full((640, 640, 3), 90, np.uint8))
+    assert sizes == [MAX_CANDIDATES]
+    assert 0 < len(scores) <= MAX_DETECTIONS and sorted(scores.tolist(), reverse=True) == scores.tolist()
+    top = boxes[np.isclose(scores, 1.0)]
+    assert len(top) == 5  # the centre box of the whole image and of each tile
+    assert np.abs(top - np.array([270, 295, 370, 345], np.float32)).max(axis=1).min() < 0.01

@@ -205,6 +205,9 @@ class Detector:
         img = as_bgr(img, where)
         if self.cfg.tiles:
             boxes, scores = self._tiled_candidates(img)
+            if len(scores) > MAX_CANDIDATES:  # as for one pass: the best of all passes go into NMS
+                best = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
+                boxes, scores = boxes[best], scores[best]
             keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
             boxes, scores = boxes[keep], scores[keep]
         else:  # boxes suppressed in the model's input pixels, then scaled to the image
