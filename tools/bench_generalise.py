@@ -7,9 +7,9 @@ Simulates N randomised yards (``vat simulate --random SEED``, seeds S, S+1, ...,
 :mod:`vat.simulate.random_yard` says what is drawn), runs ``vat run`` and ``vat evaluate``
 on each (fresh workspaces under ``--workdir``, each in a child process), and prints per
 yard and in total: LA (of all containers, and of those the cameras showed in three images or
-more: the truth's boxes; and how many containers any image shows at all), IDA, ISO codes read, DM, count error, false containers, mean
-position and heading error, and size-class accuracy (localized containers whose model has
-the true size class).  The rows and totals are also written to ``DIR/bench_generalise.json``.
+more: the truth's boxes; and how many containers any image shows at all), IDA, ISO codes
+read, DM, count error, false containers, mean position and heading error, and size-class
+accuracy (localized containers whose model has the true size class).  The rows and totals are also written to ``DIR/bench_generalise.json``.
 
 **The default seeds (from 1000) were never used to choose any parameter**: the generator's
 ranges and probabilities were set, and its tests written, on seeds below 100 and a few
@@ -125,8 +125,8 @@ def _f(v, fmt):
 
 
 def print_table(rows: list[dict], failed: list[dict]) -> dict:
-    head = (f"{'seed':>5} {'image':>9} {'weather':>8} {'LA':>6} {'LA seen':>7} {'shown':>5} {'IDA':>5} {'codes':>6} {'DM':>3} {'count':>6} "
-            f"{'false':>5} {'pos m':>6} {'head deg':>8} {'size':>6} {'painted':>7} {'s':>6}  layout")
+    head = (f"{'seed':>5} {'image':>9} {'weather':>8} {'LA':>6} {'LA seen':>7} {'shown':>5} {'IDA':>5} {'codes':>6} "
+            f"{'DM':>3} {'count':>6} {'false':>5} {'pos m':>6} {'head deg':>8} {'size':>6} {'painted':>7} {'s':>6}  layout")
     print(head)
     for r in rows:
         print(f"{r['seed']:>5} {r['image']:>9} {r['weather']:>8} {r['localized']:>3}/{r['assets']:<2} "
@@ -138,9 +138,8 @@ def print_table(rows: list[dict], failed: list[dict]) -> dict:
     for f in failed:
         print(f"{f['seed']:>5} FAILED at {f['stage']} (see {f['log']})")
     tot = {k: sum(r[k] for r in rows) for k in ("assets", "localized", "seen", "shown", "localized_seen", "tagged",
-                                                "identified",
-                                                "coded", "codes_read", "DM", "count_error", "false_containers",
-                                                "size_class_right")}
+                                                "identified", "coded", "codes_read", "DM", "count_error",
+                                                "false_containers", "size_class_right")}
     pos = [e for r in rows for e in r["position_errors_m"]]
     hd = [e for r in rows for e in r["heading_errors_deg"]]
     tot.update({

@@ -294,7 +294,8 @@ def main(argv=None) -> int:
         if a.photos:
             names = None if a.all_photos else held_out_photos(a.photos)
             # pooled, then apart: the photos holding few containers, and the crowded ones
-            for key, res in evaluate_photos_by_crowding(a.photos, DetectConfig(model=a.model, tiles=a.tiles), names).items():
+            cfg = DetectConfig(model=a.model, tiles=a.tiles)
+            for key, res in evaluate_photos_by_crowding(a.photos, cfg, names).items():
                 everything[key] = res
                 rows.append(("photos", key[len("photos"):] or ("held-out" if names else "all"), res["overall"]))
     except VatError as e:

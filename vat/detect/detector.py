@@ -170,21 +170,18 @@ class Detector:
         except Exception as e:
             first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise VatError(self.path, f"the model failed on a {blob.shape} input ({first[:200]})") from None
-        boxes, scores = self.decode(out)
-        if len(scores) > MAX_CANDIDATES:  # as YOLO's max_nms: only the best candidates go into NMS
-            best = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
-            boxes, scores = boxes[best], scores[best]
+        boxes, scores = _best_candidates(*self.decode(out))
         return boxes, scores, r, (left, top)
 
     def _tiled_candidates(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every pass's candidates (``DetectConfig.tiles``) in image pixels: the whole image's,
         then each tile's, less the boxes a tile's inner edge cuts."""
         h, w = img.shape[:2]
-        boxes, scores, r, (left, top) = self._candidates(img)
-        parts = [((boxes - np.array([left, top, left, top], np.float32)) / r, scores)]
+        boxes, scores, r, pad = self._candidates(img)
+        parts = [(_unletterbox(boxes, r, pad), scores)]
         for x0, y0, x1, y1 in tile_windows(w, h, self.cfg.tiles):
-            b, s, r, (left, top) = self._candidates(img[y0:y1, x0:x1])
-            b = (b - np.array([left, top, left, top], np.float32)) / r
+            b, s, r, pad = self._candidates(img[y0:y1, x0:x1])
+            b = _unletterbox(b, r, pad)
             b[:, [0, 2]] = b[:, [0, 2]].clip(0, x1 - x0)
             b[:, [1, 3]] = b[:, [1, 3]].clip(0, y1 - y0)
             cut = np.zeros(len(s), bool)
@@ -203,23 +200,35 @@ class Detector:
         """Detect containers in a BGR image: (boxes (N, 4) x0 y0 x1 y1 in image pixels, scores (N,)),
         best first."""
         img = as_bgr(img, where)
-        if self.cfg.tiles:
-            boxes, scores = self._tiled_candidates(img)
-            if len(scores) > MAX_CANDIDATES:  # as for one pass: the best of all passes go into NMS
-                best = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
-                boxes, scores = boxes[best], scores[best]
+        if self.cfg.tiles:  # as for one pass: the best of all passes go into NMS
+            boxes, scores = _best_candidates(*self._tiled_candidates(img))
             keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
             boxes, scores = boxes[keep], scores[keep]
         else:  # boxes suppressed in the model's input pixels, then scaled to the image
-            boxes, scores, r, (left, top) = self._candidates(img)
+            boxes, scores, r, pad = self._candidates(img)
             keep = nms(boxes, scores, self.cfg.nms_iou)[:MAX_DETECTIONS]
-            boxes, scores = boxes[keep], scores[keep]
-            boxes = (boxes - np.array([left, top, left, top], np.float32)) / r
+            boxes, scores = _unletterbox(boxes[keep], r, pad), scores[keep]
         h, w = img.shape[:2]
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
         ok = (boxes[:, 2] - boxes[:, 0] >= 1) & (boxes[:, 3] - boxes[:, 1] >= 1)
         return boxes[ok], scores[ok]
+
+
+def _best_candidates(boxes: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """At most ``MAX_CANDIDATES`` boxes, the best first where there were more (as YOLO's
+    max_nms: only the best candidates go into NMS)."""
+    if len(scores) > MAX_CANDIDATES:
+        best = np.argsort(-scores, kind="stable")[:MAX_CANDIDATES]
+        boxes, scores = boxes[best], scores[best]
+    return boxes, scores
+
+
+def _unletterbox(boxes: np.ndarray, r: float, pad) -> np.ndarray:
+    """Boxes (xyxy) in a letterbox's pixels -> in the image it was made from (scale ``r``,
+    ``pad`` = (left, top) grey bands: ``Detector.letterbox``)."""
+    left, top = pad
+    return (boxes - np.array([left, top, left, top], np.float32)) / r
 
 
 def tile_windows(width: int, height: int, grids) -> list[tuple[int, int, int, int]]:
