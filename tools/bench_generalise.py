@@ -9,7 +9,9 @@ on each (fresh workspaces under ``--workdir``, each in a child process), and pri
 yard and in total: LA (of all containers, and of those the cameras showed in three images or
 more: the truth's boxes; and how many containers any image shows at all), IDA, ISO codes
 read, DM, count error, false containers, mean position and heading error, and size-class
-accuracy (localized containers whose model has the true size class).  The rows and totals are also written to ``DIR/bench_generalise.json``.
+accuracy (localized containers whose model has the true size class; and of the localized
+containers whose length some image shows: ``length_shown``, column "size len").  The rows
+and totals are also written to ``DIR/bench_generalise.json``.
 
 **The default seeds (from 1000) were never used to choose any parameter**: the generator's
 ranges and probabilities were set, and its tests written, on seeds below 100 and a few
@@ -92,14 +94,112 @@ def seen_containers(ws: Path, min_images: int = SEEN_MIN_IMAGES) -> set:
     return {c for c, k in n.items() if k >= min_images}
 
 
+# A face counts as shown where the view ray is within arccos(1 / MAX_TILT) (64 degrees) of
+# its normal: SIFT follows an affine tilt up to about 2.25 and fails beyond (Morel and Yu,
+# "ASIFT", SIAM J. Imaging Sci. 2009), so a wall seen past it (down the 0.3 m gap between
+# two containers side by side) gives no points to measure.
+MAX_TILT = 2.25
+FACE_STEP_M = 0.4  # face samples' spacing
+SHOWN_FACE_SHARE = 0.5  # a face with a painted code counts as shown at this share of its samples
+
+
+def _face_samples(box, face: str):
+    """Sample points just outside one face of a simulated box (world), its outward normal
+    and the samples' local x (along the container's length)."""
+    import numpy as np
+    L, W, H = box.size
+    zs = box.z0 + np.arange(FACE_STEP_M / 2, H, FACE_STEP_M)
+    sign = 1.0 if face[0] == "+" else -1.0
+    if face[1] == "y":
+        X, Z = np.meshgrid(np.arange(-L / 2 + FACE_STEP_M / 2, L / 2, FACE_STEP_M), zs)
+        Y = np.full_like(X, sign * (W / 2 + 0.01))
+    else:
+        Y, Z = np.meshgrid(np.arange(-W / 2 + FACE_STEP_M / 2, W / 2, FACE_STEP_M), zs)
+        X = np.full_like(Y, sign * (L / 2 + 0.01))
+    Q = np.stack([X.ravel(), Y.ravel(), Z.ravel()], axis=1)
+    n = np.zeros(3)
+    n["xy".index(face[1])] = sign
+    return box.to_world(Q), box.dir_to_world(n[None])[0], Q[:, 0]
+
+
+def length_shown(ws: Path) -> set:
+    """The containers of ``ws``'s truth whose length some image shows: a side wall over half
+    the container's length in one image, or a painted size-type code on a face (the door
+    end, where the code is painted there too, or a side) that one image shows over
+    ``SHOWN_FACE_SHARE`` of it.  A face sample counts where it is inside the image, unhidden
+    by any box of the scene (containers, cars, the rest) and within ``MAX_TILT`` of face-on,
+    with the true poses.  A container shown only by a plain end face (the front, or a door
+    without a size-type code) shows nothing of its length: the model stage's ``length:
+    unknown``, which ``vat evaluate`` does not count as a right size class."""
+    import numpy as np
+
+    from vat.geometry import invert_T, make_T, rot_z
+    from vat.simulate import build_world
+    from vat.simulate.scene import load_scene
+    from vat.survey import load_frames, load_rig
+    truth = ws / "truth"
+    scene = load_scene(truth / "scene.yaml")
+    world = build_world(scene)
+    rig = load_rig(truth / "rig.yaml")
+    frames = load_frames(truth / "frames.csv", rig, ws / "survey", check_images=False)
+    vx, vy, vyaw = scene.vision_frame
+    T_yard_vision = make_T(rot_z(vyaw), [vx, vy, 0.0])
+    faces = {(b.owner, f): _face_samples(b, f) for b in world.boxes if b.owner >= 0 for f in ("-x", "+x", "-y", "+y")}
+    share = dict.fromkeys(faces, 0.0)  # the largest share of a face that one image shows
+    span = dict.fromkeys(faces, 0.0)  # the longest stretch of a side (m, along the length) one image shows
+    for fr in frames:
+        for cam in fr.images:
+            rc = rig[cam]
+            T_yard_cam = T_yard_vision @ fr.T_vision_body @ rc.T_body_camera
+            T_cam_yard = invert_T(T_yard_cam)
+            o = T_yard_cam[:3, 3]
+            for key, (P, n, x) in faces.items():
+                R = o - P
+                dist = np.linalg.norm(R, axis=1)
+                ok = R @ n >= dist / MAX_TILT
+                if not ok.any():
+                    continue
+                uv, inside = rc.camera.project(P @ T_cam_yard[:3, :3].T + T_cam_yard[:3, 3])
+                ok &= inside & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < rc.camera.width) & (uv[:, 1] < rc.camera.height)
+                idx = np.nonzero(ok)[0]
+                if not len(idx):
+                    continue
+                D = -R[idx] / dist[idx, None]
+                for b in world.boxes:
+                    keep = ~(b.intersect(o, D) < dist[idx] - 0.05)
+                    idx, D = idx[keep], D[keep]
+                if not len(idx):
+                    continue
+                share[key] = max(share[key], len(idx) / len(P))
+                if key[1][1] == "y":
+                    span[key] = max(span[key], float(x[idx].max() - x[idx].min()) + FACE_STEP_M)
+    out = set()
+    for k, c in enumerate(scene.containers):
+        side = max(span[(k, "-y")], span[(k, "+y")])
+        code = bool(c.code) and c.size_type_code is not None and (
+            (c.markings.door_code and share[(k, "-x")] >= SHOWN_FACE_SHARE)
+            or max(share[(k, "-y")], share[(k, "+y")]) >= SHOWN_FACE_SHARE)
+        if side >= c.size[0] / 2 or code:
+            out.add(c.id)
+    return out
+
+
+def _size_right(r: dict) -> bool:
+    """``vat evaluate``'s rule for one asset row: localized, the true class, nothing unknown."""
+    return bool(r.get("localized") and r.get("size_class") and r.get("size_class_found") == r["size_class"]
+                and "unknown" not in (r.get("length_found"), r.get("height_found")))
+
+
 def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | None = None,
-             shown: set | None = None) -> dict:
+             shown: set | None = None, length: set | None = None) -> dict:
     """A yard's row; ``seen``: the containers shown in ``SEEN_MIN_IMAGES`` images or more,
-    ``shown``: in one or more (default: every container, for both)."""
+    ``shown``: in one or more, ``length``: those whose length an image shows
+    (``length_shown``; default: every container, for all three)."""
     w, h = int(round(1920 * doc["image_scale"])), int(round(1080 * doc["image_scale"]))
     per = metrics.get("per_asset") or []
     seen = {r["id"] for r in per} if seen is None else seen
     shown = {r["id"] for r in per} if shown is None else shown
+    length = {r["id"] for r in per} if length is None else length
     pos = [r["position_error_m"] for r in per if r.get("position_error_m") is not None]
     head = [r["heading_error_deg"] for r in per if r.get("heading_error_deg") is not None]
     size_right = metrics.get("size_class_right", 0)  # evaluate's count: a length or height left unknown is not right
@@ -109,6 +209,8 @@ def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | No
         "localized": metrics["localized"], "seen": sum(1 for r in per if r["id"] in seen),
         "shown": sum(1 for r in per if r["id"] in shown),
         "localized_seen": sum(1 for r in per if r["id"] in seen and r.get("localized")),
+        "localized_length_shown": sum(1 for r in per if r["id"] in length and r.get("localized")),
+        "size_right_length_shown": sum(1 for r in per if r["id"] in length and _size_right(r)),
         "tagged": metrics["tagged"], "identified": metrics["identified"],
         "coded": metrics["coded"], "codes_read": metrics["codes_read"], "DM": metrics["DM"],
         "count_error": metrics["count_error"], "false_containers": metrics["false_containers"],
@@ -126,7 +228,8 @@ def _f(v, fmt):
 
 def print_table(rows: list[dict], failed: list[dict]) -> dict:
     head = (f"{'seed':>5} {'image':>9} {'weather':>8} {'LA':>6} {'LA seen':>7} {'shown':>5} {'IDA':>5} {'codes':>6} "
-            f"{'DM':>3} {'count':>6} {'false':>5} {'pos m':>6} {'head deg':>8} {'size':>6} {'painted':>7} {'s':>6}  layout")
+            f"{'DM':>3} {'count':>6} {'false':>5} {'pos m':>6} {'head deg':>8} {'size':>6} {'size len':>8} {'painted':>7} "
+            f"{'s':>6}  layout")
     print(head)
     for r in rows:
         print(f"{r['seed']:>5} {r['image']:>9} {r['weather']:>8} {r['localized']:>3}/{r['assets']:<2} "
@@ -134,12 +237,14 @@ def print_table(rows: list[dict], failed: list[dict]) -> dict:
               f"{r['identified']:>2}/{r['tagged']:<2} {r['codes_read']:>3}/{r['coded']:<2} {r['DM']:>3} "
               f"{r['count_error']:>+6d} {r['false_containers']:>5} {_f(r['mean_position_error_m'], '6.3f')} "
               f"{_f(r['mean_heading_error_deg'], '8.2f')} {r['size_class_right']:>3}/{r['localized']:<2} "
+              f"{r['size_right_length_shown']:>5}/{r['localized_length_shown']:<2} "
               f"{r['size_painted']:>3}/{r['assets']:<3} {r['seconds']:>6.0f}  {r['layout']}")
     for f in failed:
         print(f"{f['seed']:>5} FAILED at {f['stage']} (see {f['log']})")
     tot = {k: sum(r[k] for r in rows) for k in ("assets", "localized", "seen", "shown", "localized_seen", "tagged",
                                                 "identified", "coded", "codes_read", "DM", "count_error",
-                                                "false_containers", "size_class_right")}
+                                                "false_containers", "size_class_right", "localized_length_shown",
+                                                "size_right_length_shown")}
     pos = [e for r in rows for e in r["position_errors_m"]]
     hd = [e for r in rows for e in r["heading_errors_deg"]]
     tot.update({
@@ -150,6 +255,8 @@ def print_table(rows: list[dict], failed: list[dict]) -> dict:
         "shown_share": tot["shown"] / tot["assets"] if tot["assets"] else None,
         "IDA": tot["identified"] / tot["tagged"] if tot["tagged"] else None,
         "size_class_accuracy": tot["size_class_right"] / tot["localized"] if tot["localized"] else None,
+        "size_class_accuracy_length_shown": (tot["size_right_length_shown"] / tot["localized_length_shown"]
+                                             if tot["localized_length_shown"] else None),
         "mean_position_error_m": sum(pos) / len(pos) if pos else None,
         "max_position_error_m": max(pos) if pos else None,
         "mean_heading_error_deg": sum(hd) / len(hd) if hd else None})
@@ -164,7 +271,9 @@ def print_table(rows: list[dict], failed: list[dict]) -> dict:
           f"position error mean {_f(tot['mean_position_error_m'], '.3f')} m "
           f"(max {_f(tot['max_position_error_m'], '.2f')}), "
           f"heading {_f(tot['mean_heading_error_deg'], '.2f')} deg, "
-          f"size class {tot['size_class_right']}/{tot['localized']} ({_f(tot['size_class_accuracy'], '.1%')})")
+          f"size class {tot['size_class_right']}/{tot['localized']} ({_f(tot['size_class_accuracy'], '.1%')}; "
+          f"of the {tot['localized_length_shown']} whose length an image shows {tot['size_right_length_shown']}, "
+          f"{_f(tot['size_class_accuracy_length_shown'], '.1%')})")
     return tot
 
 
@@ -212,7 +321,8 @@ def main():
             print(f"yard {seed}: vat {stage} failed (exit {rc}); see {log}", flush=True)
             continue
         metrics = json.loads((ws / "report" / "metrics.json").read_text())
-        rows.append(yard_row(seed, doc, metrics, time.time() - t0, seen_containers(ws), seen_containers(ws, 1)))
+        rows.append(yard_row(seed, doc, metrics, time.time() - t0, seen_containers(ws), seen_containers(ws, 1),
+                             length_shown(ws)))
         print(f"yard {seed}: {len(doc['containers'])} containers, {rows[-1]['image']}, simulated in {t_sim:.0f} s, "
               f"run and evaluated in {time.time() - t0 - t_sim:.0f} s", flush=True)
     print()
