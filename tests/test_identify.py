@@ -41,20 +41,24 @@ def test_tag_identified_and_placed_in_vision(ws):
 
 def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
     """Each track's boxes are read biggest first; two agreeing codes end a track's
-    reading; anything else reads up to four."""
+    reading, and so do two boxes that show no piece of a code; anything else reads up to
+    four."""
     import vat.codes
     import vat.identify as ident
     from vat.config import IdentifyConfig
-    script = {"agree": ["MSKU9070323", "MSKU9070323", "X", "X"], "empty": [None, None, "X", "X"],
+    script = {"agree": ["MSKU9070323", "MSKU9070323", "X", "X"], "piece": [None, None, "X", "X"],
               "differ": ["MSKU9070323", "CSQU3054383", "MSKU9070323", None],
-              "one": [None, "MSKU9070323", None, None]}
+              "one": [None, "MSKU9070323", None, None], "plain": [None, None, "X", "X"]}
+    # what OCR reads in a box that holds no whole code: a code's owner prefix, or an owner's name
+    texts = {"piece": ["MSKU 90"], "plain": ["TCL LINES", "22G1"]}
     calls = []
 
-    def fake_read(img, roi):
+    def fake_read(img, roi, with_texts=False):
         name, k = roi.key  # which track's k-th biggest box is read
         calls.append(name)
         code = script[name][k]
-        return [{"code": code, "confidence": 0.9, "box": [10, 10, 40, 20]}] if code else []
+        found = [{"code": code, "confidence": 0.9, "box": [10, 10, 40, 20]}] if code else []
+        return found, ([code] if code else texts.get(name, []))
 
     class Frame:
         def __init__(self, i):
@@ -71,11 +75,19 @@ def test_ocr_stops_early_on_two_agreeing_readings(monkeypatch):
     monkeypatch.setattr(ident, "task_survey", lambda ws: survey)
     monkeypatch.setattr(vat.codes, "read_codes", fake_read)
     readings = ident._read_track_codes(survey, "ws", areas, IdentifyConfig(), ident.Workers.here(), log=lambda *a: None)
-    assert {name: calls.count(name) for name in script} == {"agree": 2, "empty": 4, "differ": 4, "one": 4}
-    assert [len(readings[name]) for name in script] == [2, 4, 4, 4]
+    assert {name: calls.count(name) for name in script} == {"agree": 2, "piece": 4, "differ": 4, "one": 4, "plain": 2}
+    assert [len(readings[name]) for name in script] == [2, 4, 4, 4, 2]
     # each track's readings in its boxes' order, biggest first, though a pass reads two boxes a track at once
     assert [[r[0]["code"] if r else None for r in readings[name]] for name in script] == \
-        [script["agree"][:2], script["empty"], script["differ"], script["one"]]
+        [script["agree"][:2], script["piece"], script["differ"], script["one"], script["plain"][:2]]
+
+
+def test_a_piece_of_a_code_is_an_owner_prefix_or_four_serial_digits():
+    from vat.codes import code_piece_in
+    assert code_piece_in(["MSKU"]) and code_piece_in(["x", "msku 90"]) and code_piece_in(["3054"])
+    assert code_piece_in(["TGHJ"]) and code_piece_in(["5O1S"])  # O/I/S/B read as digits in a serial
+    assert not code_piece_in([]) and not code_piece_in(["TCL LINES", "22G1", "MAX GROSS", "305"])
+    assert not code_piece_in(["CSQA"])  # no category letter
 
 
 class _Box(tuple):

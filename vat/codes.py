@@ -264,13 +264,28 @@ def _overlaps(a, b) -> bool:
 # ----------------------------------------------------------------------------- API
 
 
-def read_codes(image_bgr: np.ndarray, roi=None) -> list[dict]:
+# A piece of a code in one OCR line, wrong-kind characters allowed as ``_as_code`` corrects
+# them: an owner prefix (three letters and the category U, J or Z) or four characters of the
+# six-digit serial in a row.
+_OWNER_PIECE = re.compile(r"[A-Z0158]{3}[UJZ]")
+_SERIAL_PIECE = re.compile(r"[0-9OISB]{4}")
+
+
+def code_piece_in(texts) -> bool:
+    """Whether any of these OCR texts holds a piece of an ISO 6346 code
+    (``_OWNER_PIECE``, ``_SERIAL_PIECE``): where the largest views show none, a smaller
+    view of the same container will not show a whole code (identify reads no further)."""
+    return any(_OWNER_PIECE.search(t) or _SERIAL_PIECE.search(t) for t in (_normalize(x) for x in texts))
+
+
+def read_codes(image_bgr: np.ndarray, roi=None, with_texts: bool = False):
     """ISO 6346 codes painted in an image.
 
     ``image_bgr``: (H, W, 3) uint8 BGR (a grey (H, W) image is accepted too); ``roi``:
     optional [x0, y0, x1, y1] pixel rectangle to read (a track's box), clipped to the
     image.  Returns ``[{"code", "confidence", "box", "text"}]`` (see ``parse_codes``), boxes in
-    the full image's pixels; only codes whose check digit is right.
+    the full image's pixels; only codes whose check digit is right.  ``with_texts``: returns
+    ``(codes, texts)``, ``texts`` every line OCR read in the image or roi.
     """
     img = np.asarray(image_bgr)
     if img.dtype != np.uint8 or img.ndim not in (2, 3):
@@ -284,7 +299,7 @@ def read_codes(image_bgr: np.ndarray, roi=None) -> list[dict]:
         x0, y0 = int(max(0, np.floor(rx0))), int(max(0, np.floor(ry0)))
         x1, y1 = int(min(w, np.ceil(rx1))), int(min(h, np.ceil(ry1)))
         if x1 - x0 < 2 or y1 - y0 < 2:
-            return []
+            return ([], []) if with_texts else []
         img = img[y0:y1, x0:x1]
     lines = ocr_lines(np.ascontiguousarray(img))
     codes, partial = _parse(lines)
@@ -292,7 +307,7 @@ def read_codes(image_bgr: np.ndarray, roi=None) -> list[dict]:
     _attach_size_types(codes, lines)
     for c in codes:
         c["box"] = [c["box"][0] + x0, c["box"][1] + y0, c["box"][2] + x0, c["box"][3] + y0]
-    return codes
+    return (codes, [ln["text"] for ln in lines]) if with_texts else codes
 
 
 # ISO 6346 size and type: length code (2 = 20 ft, 4 = 40 ft, L = 45 ft), height code

@@ -92,8 +92,9 @@ def _may_hold_code(box, image_height: int, min_char_px: float) -> bool:
 
 def read_codes_chunk(workspace: str, images: list, margin: float) -> list:
     """One task: OCR of track boxes, image by image ``[(frame, camera, [(track, box)])]``;
-    returns ``[(track, codes whose centre is in the box)]`` in the same order."""
-    from .codes import read_codes
+    returns ``[(track, codes whose centre is in the box, whether the crop shows a piece of
+    a code: vat.codes.code_piece_in)]`` in the same order."""
+    from .codes import code_piece_in, read_codes
     survey = task_survey(workspace)
     frames = {f.index: f for f in survey.frames}
     out = []
@@ -101,8 +102,8 @@ def read_codes_chunk(workspace: str, images: list, margin: float) -> list:
         img = read_image(survey, frames[fi], cam)
         h, w = img.shape[:2]
         for name, box in boxes:
-            found = read_codes(img, roi=_crop_box(box, margin, w, h))
-            out.append((name, [c for c in found if _centre_in_box(c["box"], box)]))
+            found, texts = read_codes(img, roi=_crop_box(box, margin, w, h), with_texts=True)
+            out.append((name, [c for c in found if _centre_in_box(c["box"], box)], code_piece_in(texts)))
     return out
 
 
@@ -163,9 +164,10 @@ def search_tags_chunk(workspace: str, images: list, cfg: IdentifyConfig) -> list
 def _read_track_codes(survey, workspace, areas, cfg, workers, log) -> dict[str, list]:
     """OCR of each track's largest boxes (at most ``OCR_FRAMES_PER_TRACK``), biggest first.
     A track stops after two boxes when they agree on a code (firm: a code read in two
-    frames); otherwise it goes on to its third and fourth box (a code is often legible only
-    in some views: on the thesis survey B2's code was read in its third and fourth boxes
-    only).  So the boxes are read in two passes, each one map over the workers: every
+    frames), or when neither shows a piece of one (``vat.codes.code_piece_in``: no owner
+    prefix, no four serial digits; a smaller view will not show more).  Otherwise it goes
+    on to its third and fourth box (a code is often legible only in some views: on the
+    thesis survey B2's code was read in its third and fourth boxes only).  So the boxes are read in two passes, each one map over the workers: every
     track's first and second boxes, then the third and fourth of the tracks not firm.  In a
     pass an image is decoded once for all the boxes it holds, and the images go out biggest
     boxes first, so the pass does not end waiting for one large crop."""
@@ -174,11 +176,13 @@ def _read_track_codes(survey, workspace, areas, cfg, workers, log) -> dict[str, 
             for name, lst in areas.items()}
     todo = {name: boxes for name, boxes in todo.items() if boxes}
     readings: dict[str, list] = defaultdict(list)
+    pieces: set[str] = set()  # tracks whose boxes read so far show a piece of a code
     t0, n_read = time.time(), 0
     for first in range(0, OCR_FRAMES_PER_TRACK, 2):
         rounds = range(first, min(first + 2, OCR_FRAMES_PER_TRACK))
-        firm = set() if first < 2 else {  # tracks whose first two boxes agree on a code
-            name for name, rs in readings.items() if len(rs) == 2 and {r["code"] for r in rs[0]} & {r["code"] for r in rs[1]}}
+        firm = set() if first < 2 else {  # tracks whose first two boxes agree on a code, or show none of one
+            name for name, rs in readings.items()
+            if name not in pieces or (len(rs) == 2 and {r["code"] for r in rs[0]} & {r["code"] for r in rs[1]})}
         jobs = {rnd: sorted(((boxes[rnd][0], boxes[rnd][1], name, boxes[rnd][2])
                              for name, boxes in todo.items() if rnd < len(boxes) and name not in firm),
                             key=lambda j: (j[0], j[1]))
@@ -195,13 +199,17 @@ def _read_track_codes(survey, workspace, areas, cfg, workers, log) -> dict[str, 
         for t, part in zip(tasks, workers.map(read_codes_chunk, tasks, f"identify: OCR of boxes {first + 1} and "
                                               f"{first + 2} of each track", sizes=[sum(len(b) for _, _, b in t[1])
                                                                                    for t in tasks], unit="boxes")):
-            for (fi, cam, name), (_, found) in zip(((fi, cam, name) for fi, cam, bs in t[1] for name, _ in bs), part):
+            for (fi, cam, name), (_, found, piece) in zip(((fi, cam, name) for fi, cam, bs in t[1] for name, _ in bs),
+                                                          part):
                 got[(name, fi, cam)] = found
+                if piece:
+                    pieces.add(name)
         for rnd in rounds:  # each track's readings biggest box first, as the rounds read them
             for fi, cam, name, _ in jobs[rnd]:
                 readings[name].append(got[(name, fi, cam)])
                 n_read += 1
-    log(f"identify: OCR read {n_read} track boxes of {len(todo)} tracks in {time.time() - t0:.0f} s")
+    log(f"identify: OCR read {n_read} track boxes of {len(todo)} tracks in {time.time() - t0:.0f} s "
+        f"({len(set(todo) - pieces)} tracks showed no piece of a code in their largest boxes)")
     return readings
 
 
