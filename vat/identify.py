@@ -167,10 +167,11 @@ def _read_track_codes(survey, workspace, areas, cfg, workers, log) -> dict[str, 
     frames), or when neither shows a piece of one (``vat.codes.code_piece_in``: no owner
     prefix, no four serial digits; a smaller view will not show more).  Otherwise it goes
     on to its third and fourth box (a code is often legible only in some views: on the
-    thesis survey B2's code was read in its third and fourth boxes only).  So the boxes are read in two passes, each one map over the workers: every
-    track's first and second boxes, then the third and fourth of the tracks not firm.  In a
-    pass an image is decoded once for all the boxes it holds, and the images go out biggest
-    boxes first, so the pass does not end waiting for one large crop."""
+    thesis survey B2's code was read in its third and fourth boxes only).  So the boxes are
+    read in two passes, each one map over the workers: every track's first and second
+    boxes, then the third and fourth of the tracks not firm.  In a pass an image is decoded
+    once for all the boxes it holds, and the images go out biggest boxes first, so the pass
+    does not end waiting for one large crop."""
     todo = {name: [(fi, cam, box) for _, fi, cam, box in sorted(lst, key=lambda a: -a[0])[:OCR_FRAMES_PER_TRACK]
                    if _may_hold_code(box, survey.cameras[cam].camera.height, cfg.min_code_char_px)]
             for name, lst in areas.items()}
