@@ -184,17 +184,12 @@ def length_shown(ws: Path) -> set:
     return out
 
 
-def _size_right(r: dict) -> bool:
-    """``vat evaluate``'s rule for one asset row: localized, the true class, nothing unknown."""
-    return bool(r.get("localized") and r.get("size_class") and r.get("size_class_found") == r["size_class"]
-                and "unknown" not in (r.get("length_found"), r.get("height_found")))
-
-
 def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | None = None,
              shown: set | None = None, length: set | None = None) -> dict:
     """A yard's row; ``seen``: the containers shown in ``SEEN_MIN_IMAGES`` images or more,
     ``shown``: in one or more, ``length``: those whose length an image shows
     (``length_shown``; default: every container, for all three)."""
+    from vat.evaluate import size_class_right
     w, h = int(round(1920 * doc["image_scale"])), int(round(1080 * doc["image_scale"]))
     per = metrics.get("per_asset") or []
     seen = {r["id"] for r in per} if seen is None else seen
@@ -210,7 +205,7 @@ def yard_row(seed: int, doc: dict, metrics: dict, seconds: float, seen: set | No
         "shown": sum(1 for r in per if r["id"] in shown),
         "localized_seen": sum(1 for r in per if r["id"] in seen and r.get("localized")),
         "localized_length_shown": sum(1 for r in per if r["id"] in length and r.get("localized")),
-        "size_right_length_shown": sum(1 for r in per if r["id"] in length and _size_right(r)),
+        "size_right_length_shown": sum(1 for r in per if r["id"] in length and size_class_right(r)),
         "tagged": metrics["tagged"], "identified": metrics["identified"],
         "coded": metrics["coded"], "codes_read": metrics["codes_read"], "DM": metrics["DM"],
         "count_error": metrics["count_error"], "false_containers": metrics["false_containers"],

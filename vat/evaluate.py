@@ -63,6 +63,17 @@ def _model_contains(model: dict, point, tol: float) -> bool:
     return False
 
 
+def _size_undecided(row: dict) -> bool:
+    return "unknown" in (row.get("length_found"), row.get("height_found"))
+
+
+def size_class_right(row: dict) -> bool:
+    """Whether one of ``score_inventory``'s asset rows counts in ``size_class_right``:
+    localized, with the true size class, and neither its length nor its height unknown."""
+    return bool(row.get("localized") and row.get("size_class") and row.get("size_class_found") == row["size_class"]
+                and not _size_undecided(row))
+
+
 def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags: list[dict],
                     cfg: EvaluateConfig | None = None) -> dict:
     cfg = cfg or EvaluateConfig()
@@ -123,11 +134,8 @@ def score_inventory(models: list[dict], truth_containers: list[dict], truth_tags
         per_asset.append(row)
     coded = [t for t in truth_containers if t.get("code")]
     codes_read = sum(1 for r in per_asset if r["code"] and r["code_found"] == r["code"])
-    def undecided(r):
-        return "unknown" in (r.get("length_found"), r.get("height_found"))
-    size_right = sum(1 for r in per_asset if r["localized"] and r["size_class"] and r["size_class_found"] == r["size_class"]
-                     and not undecided(r))
-    size_unknown = sum(1 for r in per_asset if r["localized"] and undecided(r))
+    size_right = sum(1 for r in per_asset if size_class_right(r))
+    size_unknown = sum(1 for r in per_asset if r["localized"] and _size_undecided(r))
     return {
         "assets": n, "models": len(models),
         "LA": len(primary) / n if n else 0.0, "localized": len(primary),
