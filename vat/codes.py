@@ -267,8 +267,8 @@ def _overlaps(a, b) -> bool:
 # A piece of a code in one OCR line, wrong-kind characters allowed as ``_as_code`` corrects
 # them: an owner prefix (three letters and the category U, J or Z) or four characters of the
 # six-digit serial in a row.
-_OWNER_PIECE = re.compile(r"[A-Z0158]{3}[UJZ]")
-_SERIAL_PIECE = re.compile(r"[0-9OISB]{4}")
+_OWNER_PIECE = re.compile("[A-Z" + "".join(_AS_LETTER) + "]{3}[UJZ]")
+_SERIAL_PIECE = re.compile("[0-9" + "".join(_AS_DIGIT) + "]{4}")
 
 
 def code_piece_in(texts) -> bool:
