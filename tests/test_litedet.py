@@ -19,9 +19,10 @@ MODEL = ROOT / "vat" / "models" / "container_detector_lite0.onnx"
 PHOTOS = ROOT.parent / "shared" / "data" / "containers" / "yard-photos" / "train"
 
 from tools.detector import td  # noqa: E402  (train_detector: no torch at import)
-from tools.detector.data import Mixer, training_photos  # noqa: E402
+from tools.detector.data import Mixer, photo_tile, training_photos  # noqa: E402
 from tools.detector.fisheye import warp_photo  # noqa: E402
 from tools.detector.paste import _place  # noqa: E402
+from vat.detect.detector import tile_windows  # noqa: E402
 
 
 def _train_extra():
@@ -316,3 +317,42 @@ def test_paste_adds_its_box_and_hides_covered_ones():
     ys, xs = np.nonzero(out[..., 0] == 255)
     assert np.allclose(b[-1], [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
     assert len(b) + len(ig) == 2
+
+
+def test_a_photo_tile_is_one_of_the_readouts_tiles_with_its_boxes():
+    img = np.zeros((300, 400, 3), np.uint8)
+    img[:, :, 0] = np.arange(400)[None, :] % 256
+    img[:, :, 1] = np.arange(300)[:, None]
+    # a box inside every 2x2 tile, one across the 3x3 grid's lines, one in the image's corner
+    boxes = np.array([[170, 130, 230, 170], [120, 20, 160, 60], [0, 0, 12, 10]], np.float32)
+    wins = set(tile_windows(400, 300, [2, 3]))
+    rng = np.random.default_rng(0)
+    seen = set()
+    for _ in range(80):
+        tile, b, ig = photo_tile(img, boxes, rng)
+        x0, y0 = int(tile[0, 0, 0]), int(tile[0, 0, 1])
+        win = (x0, y0, x0 + tile.shape[1], y0 + tile.shape[0])
+        assert win in wins  # the tile is cut where the readout cuts it
+        seen.add(win)
+        for bx in b:  # every box kept is inside the tile, and over 30 % of a true box
+            assert (bx >= 0).all() and bx[2] <= tile.shape[1] and bx[3] <= tile.shape[0]
+            full = boxes - np.array([x0, y0, x0, y0], np.float32)
+            inter = np.clip(np.minimum(full[:, 2:], bx[2:]) - np.maximum(full[:, :2], bx[:2]), 0, None).prod(1)
+            assert (inter >= 0.3 * (full[:, 2:] - full[:, :2]).prod(1) - 1e-3).any()
+        if win == (0, 0, *tile_windows(400, 300, [2])[0][2:]):
+            assert len(b) == 3  # the first 2x2 tile holds all three boxes whole or nearly
+    assert len(seen) >= 10  # both grids' tiles are drawn
+
+
+def test_photo_tiles_take_their_share_of_the_squares(tmp_path):
+    (tmp_path / "sim").mkdir()
+    train, _ = training_photos(PHOTOS)
+    mix = Mixer(tmp_path, train[:6], 320, tile_share=0.5)
+    assert abs(sum(mix.square_mix.values()) - 1) < 1e-9 and mix.square_mix["photo-tile"] == 0.5
+    assert abs(mix.square_mix["photo"] / mix.square_mix["photo+sim"] - 0.65 / 0.35) < 1e-9
+    mix.square_mix = {"photo-tile": 1.0}
+    rng = np.random.default_rng(1)
+    for _ in range(6):
+        img, b, ig, kind = mix.sample("square", rng)
+        assert kind == "photo-tile" and img.shape == (320, 320, 3)
+    assert Mixer(tmp_path, train[:6], 320).square_mix == {"photo": 0.65, "photo+sim": 0.35}

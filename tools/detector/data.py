@@ -6,7 +6,9 @@ width, ``frame_canvas``) and *squares* (photos, letterboxed to the square input)
 * frames: a simulated view as rendered (raw fisheye, some undistorted: ``td.Samples``), a
   simulated view with real container crops pasted in, or a real photo warped through the
   Spot CAM+ fisheye model (:mod:`.fisheye`);
-* squares: a real photo, or a real photo with simulated containers pasted on.
+* squares: a real photo, a real photo with simulated containers pasted on, or (with
+  ``tile_share``) one tile of a real photo, cut as ``vat detect``'s ``detect.tiles`` cuts
+  it (:func:`photo_tile`).
 
 Real photos are only those :func:`train_detector.training_split` leaves for training (every 5th
 by sorted name is held out; :func:`training_photos` is the one place that list is made).
@@ -26,6 +28,9 @@ from .photometric import photometric
 
 FRAME_MIX = {"sim": 0.45, "sim+real": 0.25, "photo-fisheye": 0.30}
 SQUARE_MIX = {"photo": 0.65, "photo+sim": 0.35}
+TILE_GRIDS = (2, 3)
+"""The grids of the tiles a photo is read out on (``detect.tiles: [2, 3]``,
+docs/detection.md), which the ``photo-tile`` samples are cut from."""
 
 
 def training_photos(photos_dir: Path) -> tuple[list[Path], list[str]]:
@@ -65,11 +70,36 @@ def layout(img, boxes, ignore, base_scale, rng, canvas, jitter=(0.6, 1.5)):
     return out, boxes.reshape(-1, 4).astype(np.float32), ignore.reshape(-1, 4).astype(np.float32)
 
 
+def photo_tile(img, boxes, rng, grids=TILE_GRIDS):
+    """One tile of a real photo, drawn from the tiles ``vat detect`` reads it out on
+    (:func:`vat.detect.detector.tile_windows` over ``grids``): slicing-aided fine-tuning
+    (Akyon et al. 2022, SAHI), so the net sees the small containers of a crowded photo at
+    the size the tiled readout shows them.  Returns (tile, boxes, ignore) in the tile's
+    pixels; a box the tile cuts to under 30 % of its area becomes an ignore region."""
+    from vat.detect.detector import tile_windows
+    h, w = img.shape[:2]
+    wins = tile_windows(w, h, [int(rng.choice(list(grids)))])
+    x0, y0, x1, y1 = wins[int(rng.integers(len(wins)))]
+    b = np.asarray(boxes, np.float32).reshape(-1, 4) - np.array([x0, y0, x0, y0], np.float32)
+    lim = np.array([x1 - x0, y1 - y0, x1 - x0, y1 - y0], np.float32)
+    cl = np.clip(b, 0, lim)
+    area = np.maximum(b[:, 2] - b[:, 0], 1e-3) * np.maximum(b[:, 3] - b[:, 1], 1e-3)
+    carea = np.maximum(cl[:, 2] - cl[:, 0], 0) * np.maximum(cl[:, 3] - cl[:, 1], 0)
+    good = carea >= 0.3 * area
+    ignore = cl[~good & (carea > 0)]
+    return img[y0:y1, x0:x1].copy(), cl[good].reshape(-1, 4), ignore.reshape(-1, 4).astype(np.float32)
+
+
 class Mixer:
     """Draws augmented samples of either batch shape from the simulated cache and the photos."""
 
-    def __init__(self, cache: Path, photos: list[Path], input_size: int, undistort_prob: float = 0.15):
+    def __init__(self, cache: Path, photos: list[Path], input_size: int, undistort_prob: float = 0.15,
+                 tile_share: float = 0.0):
         self.size = input_size
+        self.square_mix = dict(SQUARE_MIX)
+        if tile_share > 0:  # that share of the squares a photo tile, the others in SQUARE_MIX's ratio
+            self.square_mix = {k: v * (1 - tile_share) / sum(SQUARE_MIX.values()) for k, v in SQUARE_MIX.items()}
+            self.square_mix["photo-tile"] = tile_share
         self.sim = td.Samples(Path(cache), photos, undistort_prob, input_size)
         self.photos = photos
         self.crops = RealCrops(photos, td.photo_boxes)
@@ -84,7 +114,7 @@ class Mixer:
 
     def sample(self, shape: str, rng):
         """(image BGR uint8 on the canvas, boxes xyxy, ignore xyxy, kind)."""
-        kind = self._pick(FRAME_MIX if shape == "frame" else SQUARE_MIX, rng)
+        kind = self._pick(FRAME_MIX if shape == "frame" else self.square_mix, rng)
         if kind.startswith("sim"):
             img, boxes, ignore, base = self.sim.sim_sample(int(rng.integers(len(self.sim.sim))), rng)
             if kind == "sim+real":
@@ -97,6 +127,9 @@ class Mixer:
                 base = self.size / max(img.shape[:2])
             elif kind == "photo+sim":
                 img, boxes, ignore = paste_sim(img, boxes, ignore, self.sim.sim, rng)
+            elif kind == "photo-tile":
+                img, boxes, ignore = photo_tile(img, boxes, rng)
+                base = self.size / max(img.shape[:2])
         canvas = self.frame if shape == "frame" else self.square
         img, boxes, ignore = layout(img, boxes, ignore, base, rng, canvas)
         img = photometric(img, rng)

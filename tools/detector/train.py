@@ -54,7 +54,7 @@ def cmd_train(a):
     torch.manual_seed(td.SEED)
     torch.set_num_threads(a.threads)
     photos, held = training_photos(Path(a.photos))
-    mix = Mixer(Path(a.cache), photos, a.input, a.undistort_prob)
+    mix = Mixer(Path(a.cache), photos, a.input, a.undistort_prob, a.tile_share)
     print(f"train: {len(mix.sim.sim)} simulated views, {len(photos)} real photos "
           f"(held out: {len(held)}, every 5th by sorted name), {len(mix.crops.items)} real crops", flush=True)
     rng = np.random.default_rng(td.SEED)
@@ -145,7 +145,7 @@ def cmd_train(a):
             "batch": a.batch, "square_frac": a.square_frac, "sim_views": len(mix.sim.sim), "photos_train": len(photos),
             "photos_held_out": len(held), "params": n_params, "trained_params": n_train, "lr": a.lr,
             "backbone_lr_mult": a.backbone_lr_mult, "frozen_blocks": a.frozen_blocks,
-            "undistort_prob": a.undistort_prob, "kinds": mix.counts, "seed": td.SEED}
+            "undistort_prob": a.undistort_prob, "tile_share": a.tile_share, "kinds": mix.counts, "seed": td.SEED}
     torch.save({"model": net.state_dict(), "step": step, "seen": seen, "stride": a.stride, "info": info}, ckpt)
     Path(a.cache, f"{a.name}_info.json").write_text(json.dumps(info, indent=1))
     print(f"train: done, {step} steps, {seen} samples in {info['minutes']:.1f} min -> {ckpt}; kinds {mix.counts}", flush=True)
@@ -166,6 +166,8 @@ def add_args(t):
     t.add_argument("--frozen-blocks", type=int, default=FROZEN_BLOCKS)
     t.add_argument("--warmup", type=int, default=60)
     t.add_argument("--undistort-prob", type=float, default=0.15)
+    t.add_argument("--tile-share", type=float, default=0.0,
+                   help="share of the square samples that are one tile of a photo, cut as detect.tiles [2, 3] cuts it")
     t.add_argument("--box-weight", type=float, default=5.0)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--ckpt-every", type=int, default=100)
