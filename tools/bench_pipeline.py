@@ -7,17 +7,22 @@ per worker count in ``--workers`` (a local Dask cluster of that many worker proc
 started once per run, as ``vat run`` does), in a child process, and prints per stage the
 wall time, images per second and the peak resident memory of the run's processes together
 (the ``vat`` process and its Dask workers, sampled every 0.1 s) and of the ``vat`` process
-alone; then the whole run against the robot's capture rate (1.7 FPS x 5 cameras = 8.5
-images/s) and, for several worker counts, the speed-up.  ``--repeat-frames 2`` also runs a
-survey twice as long (the frames played again, later in time, the same poses) with the
-last worker count, to show how time and memory grow with the survey's length (each
-repetition's images are symlinks under their own names, ``r<k>_<name>``).
+alone, and the CPU seconds the run's processes spent in the stage (user + system, each
+process's counters read at every sample; what a worker spends in the last 0.1 s before it
+exits is missed): per image, and as a share of what the machine's cores could give in the
+stage's wall time (``cores busy``); then the whole run against the robot's capture rate
+(1.7 FPS x 5 cameras = 8.5 images/s) and, for several worker counts, the speed-up.
+``--repeat-frames 2`` also runs a survey twice as long (the frames played again, later in
+time, the same poses) with the last worker count, to show how time and memory grow with
+the survey's length (each repetition's images are symlinks under their own names,
+``r<k>_<name>``).
 """
 from __future__ import annotations
 
 import argparse
 import csv
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -74,21 +79,29 @@ def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
     root = psutil.Process(proc.pid)
     peaks = {"tree": 0.0, "main": 0.0}
     stage_peak: dict[str, dict] = {}
-    current = {"stage": None}
+    cpu_seen: dict[int, float] = {}  # pid -> its CPU seconds at the last sample
+    stage_cpu: dict[str, float] = {}
+    current = {"stage": None, "cpu": "outside the stages"}
     stop = threading.Event()
 
     def sample():
         while not stop.is_set():
-            rss = {}
+            rss, cpu = {}, 0.0
             try:
                 for p in [root] + root.children(recursive=True):
                     try:
-                        rss[p.pid] = p.memory_info().rss / 2**20
+                        with p.oneshot():
+                            rss[p.pid] = p.memory_info().rss / 2**20
+                            t = p.cpu_times()
+                        now = t.user + t.system
+                        cpu += now - cpu_seen.get(p.pid, 0.0)
+                        cpu_seen[p.pid] = now
                     except psutil.Error:
                         pass
             except psutil.Error:
                 pass
             tree, main = sum(rss.values()), rss.get(root.pid, 0.0)
+            stage_cpu[current["cpu"]] = stage_cpu.get(current["cpu"], 0.0) + cpu
             st = current["stage"]
             if st:
                 d = stage_peak.setdefault(st, {"tree": 0.0, "main": 0.0})
@@ -104,10 +117,11 @@ def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
         lines.append(line)
         m = re.match(r"run: (\w+) \(.*\) \.\.\.$", line)
         if m:
-            current["stage"] = m.group(1)
+            current["stage"] = current["cpu"] = m.group(1)
         m = re.match(r"run: (\w+) done in ([0-9.]+) s", line)
         if m:
             seconds[m.group(1)] = float(m.group(2))
+            current["cpu"] = "outside the stages"  # start-up, between stages, the cluster's close
     proc.wait()
     wall = time.perf_counter() - t0
     stop.set()
@@ -115,7 +129,8 @@ def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
     if proc.returncode != 0:
         raise SystemExit(f"vat run failed ({proc.returncode}):\n" + "\n".join(lines[-30:]))
     return {"workers": workers, "wall_s": round(wall, 2), "stages": seconds, "stage_peak_mb": stage_peak,
-            "peak_mb": peaks, "log": lines}
+            "peak_mb": peaks, "stage_cpu_s": {k: round(v, 2) for k, v in stage_cpu.items()},
+            "cpu_s": round(sum(stage_cpu.values()), 2), "log": lines}
 
 
 def fresh_copy(src: Path, dst: Path, times: int) -> None:
@@ -130,16 +145,28 @@ def fresh_copy(src: Path, dst: Path, times: int) -> None:
         (dst / "truth").symlink_to((src / "truth").resolve())
 
 
+def machine_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def print_table(res: dict) -> None:
-    n = res["images"]
-    print(f"\n  workers {res['workers']}, {n} images: `vat run` {res['wall_s']:.1f} s wall "
+    n, w, cores = res["images"], res["workers"], machine_cores()
+    print(f"\n  workers {w}, {n} images: `vat run` {res['wall_s']:.1f} s wall "
           f"({n / res['wall_s']:.2f} images/s; the robot records {CAPTURE_RATE:g} images/s), "
-          f"peak {res['peak_mb']['tree']:.0f} MB all processes, {res['peak_mb']['main']:.0f} MB the vat process")
-    print(f"  {'stage':<12} {'seconds':>8} {'images/s':>9} {'peak MB (all)':>14} {'peak MB (vat)':>14} {'workers':>8}")
+          f"peak {res['peak_mb']['tree']:.0f} MB all processes, {res['peak_mb']['main']:.0f} MB the vat process; "
+          f"{res['cpu_s']:.1f} CPU s ({1000 * res['cpu_s'] / n:.0f} ms per image; at {CAPTURE_RATE:g} images/s "
+          f"{cores} cores give {1000 * cores / CAPTURE_RATE:.0f}; {res['stage_cpu_s'].get('outside the stages', 0):.1f} CPU s "
+          "outside the stages)")
+    print(f"  {'stage':<12} {'seconds':>8} {'images/s':>9} {'peak MB (all)':>14} {'peak MB (vat)':>14} {'workers':>8}"
+          f" {'CPU s':>7} {'CPU ms/image':>13} {'cores busy':>11}")
     for st, sec in res["stages"].items():
         pk = res["stage_peak_mb"].get(st, {"tree": float("nan"), "main": float("nan")})
+        cpu = res["stage_cpu_s"].get(st, float("nan"))
         print(f"  {st:<12} {sec:8.1f} {n / max(sec, 1e-9):9.1f} {pk['tree']:14.0f} {pk['main']:14.0f} "
-              f"{res['workers']:>8}")
+              f"{w:>8} {cpu:7.1f} {1000 * cpu / n:13.0f} {cpu / max(sec * cores, 1e-9):10.0%}")
     sys.stdout.flush()
 
 
