@@ -15,7 +15,7 @@ stage's wall time (``cores busy``); then the whole run against the robot's captu
 ``--repeat-frames 2`` also runs a survey twice as long (the frames played again, later in
 time, the same poses) with the last worker count, to show how time and memory grow with
 the survey's length (each repetition's images are symlinks under their own names,
-``r<k>_<name>``).
+``r<k>_<name>``).  Each run's own output is kept beside the copy (``COPY-w<N>.log``).
 """
 from __future__ import annotations
 
@@ -69,6 +69,30 @@ def lengthen(src: Path, dst: Path, times: int) -> None:
         csv.writer(fh).writerows(out)
 
 
+def tree_sample(root, cpu_seen: dict) -> tuple[dict, float]:
+    """One sample of a process tree (a ``psutil.Process`` and its descendants): the resident
+    memory of each process (MB, by pid) and the CPU seconds (user + system) the tree spent
+    since the last sample, with ``cpu_seen`` (pid -> CPU seconds at its last sample)
+    updated; a process first seen counts all its CPU so far."""
+    import psutil
+    rss, cpu = {}, 0.0
+    try:
+        procs = [root] + root.children(recursive=True)
+    except psutil.Error:
+        return rss, cpu
+    for p in procs:
+        try:
+            with p.oneshot():
+                rss[p.pid] = p.memory_info().rss / 2**20
+                t = p.cpu_times()
+        except psutil.Error:
+            continue
+        now = t.user + t.system
+        cpu += now - cpu_seen.get(p.pid, 0.0)
+        cpu_seen[p.pid] = now
+    return rss, cpu
+
+
 def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
     """``vat run WS --workers N`` in a child process: per stage seconds (from its log) and
     peak memory (MB) of its process tree while the stage ran."""
@@ -86,20 +110,7 @@ def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
 
     def sample():
         while not stop.is_set():
-            rss, cpu = {}, 0.0
-            try:
-                for p in [root] + root.children(recursive=True):
-                    try:
-                        with p.oneshot():
-                            rss[p.pid] = p.memory_info().rss / 2**20
-                            t = p.cpu_times()
-                        now = t.user + t.system
-                        cpu += now - cpu_seen.get(p.pid, 0.0)
-                        cpu_seen[p.pid] = now
-                    except psutil.Error:
-                        pass
-            except psutil.Error:
-                pass
+            rss, cpu = tree_sample(root, cpu_seen)
             tree, main = sum(rss.values()), rss.get(root.pid, 0.0)
             stage_cpu[current["cpu"]] = stage_cpu.get(current["cpu"], 0.0) + cpu
             st = current["stage"]
@@ -145,6 +156,12 @@ def fresh_copy(src: Path, dst: Path, times: int) -> None:
         (dst / "truth").symlink_to((src / "truth").resolve())
 
 
+def keep_log(res: dict, path: Path) -> None:
+    """The run's own output (each stage's steps and their times) kept beside the copy."""
+    path.write_text("\n".join(res["log"]) + "\n")
+    print(f"  (the run's output: {path})")
+
+
 def machine_cores() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -186,6 +203,7 @@ def main():
     for w in counts:
         fresh_copy(src, dst, 1)
         res = run_survey(dst, w, extra)
+        keep_log(res, dst.with_name(f"{dst.name}-w{w}.log"))
         res["images"] = load_survey(dst, check_images=False).n_images
         print_table(res)
         results.append(res)
@@ -196,6 +214,7 @@ def main():
         long = dst.with_name(dst.name + f"-x{args.repeat_frames}")
         fresh_copy(src, long, args.repeat_frames)
         res = run_survey(long, counts[-1], extra)
+        keep_log(res, long.with_name(f"{long.name}-w{counts[-1]}.log"))
         res["images"], res["repeat_frames"] = load_survey(long, check_images=False).n_images, args.repeat_frames
         print_table(res)
         base = results[-1]
