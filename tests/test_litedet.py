@@ -231,7 +231,7 @@ def test_held_out_photos_are_never_read_by_the_trainer(tmp_path, monkeypatch):
     read = []
     real_imread = cv2.imread
     monkeypatch.setattr(cv2, "imread", lambda p, *a: (read.append(Path(p).name), real_imread(p, *a))[1])
-    mix = Mixer(tmp_path, train, 320)
+    mix = Mixer(tmp_path, train, 320, tile_share=0.3)  # every kind of square, photo tiles too
     assert {p.name for p, _ in mix.crops.items} <= {p.name for p in train}
     rng = np.random.default_rng(0)
     mix.sim.sim = []
