@@ -209,7 +209,8 @@ def main():
         results.append(res)
     for r in results[1:]:
         print(f"\n  speed-up, {r['workers']} workers against {results[0]['workers']}: "
-              f"{results[0]['wall_s'] / r['wall_s']:.2f}x (whole run)")
+              f"{results[0]['wall_s'] / r['wall_s']:.2f}x (whole run); CPU {r['cpu_s']:.1f} s against "
+              f"{results[0]['cpu_s']:.1f} s ({r['cpu_s'] / results[0]['cpu_s'] - 1:+.0%})")
     if args.repeat_frames > 1:
         long = dst.with_name(dst.name + f"-x{args.repeat_frames}")
         fresh_copy(src, long, args.repeat_frames)
