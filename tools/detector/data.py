@@ -39,6 +39,18 @@ def training_photos(photos_dir: Path) -> tuple[list[Path], list[str]]:
     return [Path(photos_dir) / n for n in train], held
 
 
+def cut_to(boxes, w, h, min_side=0.0):
+    """Boxes (xyxy) cut to a w x h window at the origin: (those left with at least 30 % of
+    their area and ``min_side`` px a side, clipped; the other cut ones, clipped, as ignore
+    regions).  Boxes wholly outside are dropped."""
+    b = np.asarray(boxes, np.float32).reshape(-1, 4)
+    cl = np.clip(b, 0, np.array([w, h, w, h], np.float32))
+    area = np.maximum(b[:, 2] - b[:, 0], 1e-3) * np.maximum(b[:, 3] - b[:, 1], 1e-3)
+    carea = np.maximum(cl[:, 2] - cl[:, 0], 0) * np.maximum(cl[:, 3] - cl[:, 1], 0)
+    good = (carea >= 0.3 * area) & (cl[:, 2] - cl[:, 0] >= min_side) & (cl[:, 3] - cl[:, 1] >= min_side)
+    return cl[good].reshape(-1, 4), cl[~good & (carea > 0)].reshape(-1, 4)
+
+
 def layout(img, boxes, ignore, base_scale, rng, canvas, jitter=(0.6, 1.5)):
     """Scale jitter around ``base_scale``, random placement on a grey ``canvas`` (w, h),
     horizontal flip.  Boxes cut to under 30 % of their area become ignore regions."""
@@ -56,13 +68,8 @@ def layout(img, boxes, ignore, base_scale, rng, canvas, jitter=(0.6, 1.5)):
     out[y0 - oy:y1 - oy, x0 - ox:x1 - ox] = img[y0:y1, x0:x1]
     off = np.array([ox, oy, ox, oy], np.float32)
     boxes, ignore = boxes - off, ignore - off
-    lim = np.array([cw, ch, cw, ch], np.float32)
-    cl = np.clip(boxes, 0, lim)
-    area = np.maximum(boxes[:, 2] - boxes[:, 0], 1e-3) * np.maximum(boxes[:, 3] - boxes[:, 1], 1e-3)
-    carea = np.maximum(cl[:, 2] - cl[:, 0], 0) * np.maximum(cl[:, 3] - cl[:, 1], 0)
-    good = (carea >= 0.3 * area) & (cl[:, 2] - cl[:, 0] >= 2) & (cl[:, 3] - cl[:, 1] >= 2)
-    ignore = np.concatenate([np.clip(ignore, 0, lim), cl[~good & (carea > 0)]])
-    boxes = cl[good]
+    boxes, cut = cut_to(boxes, cw, ch, min_side=2)
+    ignore = np.concatenate([np.clip(ignore, 0, np.array([cw, ch, cw, ch], np.float32)), cut])
     if rng.random() < 0.5:
         out = out[:, ::-1].copy()
         boxes = np.stack([cw - boxes[:, 2], boxes[:, 1], cw - boxes[:, 0], boxes[:, 3]], 1)
@@ -81,13 +88,8 @@ def photo_tile(img, boxes, rng, grids=TILE_GRIDS):
     wins = tile_windows(w, h, [int(rng.choice(list(grids)))])
     x0, y0, x1, y1 = wins[int(rng.integers(len(wins)))]
     b = np.asarray(boxes, np.float32).reshape(-1, 4) - np.array([x0, y0, x0, y0], np.float32)
-    lim = np.array([x1 - x0, y1 - y0, x1 - x0, y1 - y0], np.float32)
-    cl = np.clip(b, 0, lim)
-    area = np.maximum(b[:, 2] - b[:, 0], 1e-3) * np.maximum(b[:, 3] - b[:, 1], 1e-3)
-    carea = np.maximum(cl[:, 2] - cl[:, 0], 0) * np.maximum(cl[:, 3] - cl[:, 1], 0)
-    good = carea >= 0.3 * area
-    ignore = cl[~good & (carea > 0)]
-    return img[y0:y1, x0:x1].copy(), cl[good].reshape(-1, 4), ignore.reshape(-1, 4).astype(np.float32)
+    kept, ignore = cut_to(b, x1 - x0, y1 - y0)
+    return img[y0:y1, x0:x1].copy(), kept, ignore
 
 
 class Mixer:
