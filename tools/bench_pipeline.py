@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -35,6 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 CAPTURE_RATE = 1.7 * 5  # images per second the robot records
+OUTSIDE = "outside the stages"  # CPU before the first stage, between stages, at the cluster's close
 
 
 def lengthen(src: Path, dst: Path, times: int) -> None:
@@ -105,7 +105,7 @@ def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
     stage_peak: dict[str, dict] = {}
     cpu_seen: dict[int, float] = {}  # pid -> its CPU seconds at the last sample
     stage_cpu: dict[str, float] = {}
-    current = {"stage": None, "cpu": "outside the stages"}
+    current = {"stage": None, "cpu": OUTSIDE}
     stop = threading.Event()
 
     def sample():
@@ -132,7 +132,7 @@ def run_survey(ws: Path, workers: int, extra: list[str]) -> dict:
         m = re.match(r"run: (\w+) done in ([0-9.]+) s", line)
         if m:
             seconds[m.group(1)] = float(m.group(2))
-            current["cpu"] = "outside the stages"  # start-up, between stages, the cluster's close
+            current["cpu"] = OUTSIDE
     proc.wait()
     wall = time.perf_counter() - t0
     stop.set()
@@ -162,20 +162,14 @@ def keep_log(res: dict, path: Path) -> None:
     print(f"  (the run's output: {path})")
 
 
-def machine_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def print_table(res: dict) -> None:
-    n, w, cores = res["images"], res["workers"], machine_cores()
+    from vat.parallel import default_workers  # one worker per core: the machine's cores
+    n, w, cores = res["images"], res["workers"], default_workers()
     print(f"\n  workers {w}, {n} images: `vat run` {res['wall_s']:.1f} s wall "
           f"({n / res['wall_s']:.2f} images/s; the robot records {CAPTURE_RATE:g} images/s), "
           f"peak {res['peak_mb']['tree']:.0f} MB all processes, {res['peak_mb']['main']:.0f} MB the vat process; "
           f"{res['cpu_s']:.1f} CPU s ({1000 * res['cpu_s'] / n:.0f} ms per image; at {CAPTURE_RATE:g} images/s "
-          f"{cores} cores give {1000 * cores / CAPTURE_RATE:.0f}; {res['stage_cpu_s'].get('outside the stages', 0):.1f} CPU s "
+          f"{cores} cores give {1000 * cores / CAPTURE_RATE:.0f}; {res['stage_cpu_s'].get(OUTSIDE, 0):.1f} CPU s "
           "outside the stages)")
     print(f"  {'stage':<12} {'seconds':>8} {'images/s':>9} {'peak MB (all)':>14} {'peak MB (vat)':>14} {'workers':>8}"
           f" {'CPU s':>7} {'CPU ms/image':>13} {'cores busy':>11}")
